@@ -1,0 +1,9 @@
+"""Controllers behind one protocol: the spiking BDM-SNN, and fixed reference policies.
+
+Baselines (PPO, PD, LQR) live in the top-level ``baselines`` package and implement the same
+:class:`~snnctl.controllers.base.Controller` protocol.
+"""
+
+from .base import Controller, RegionPolicyController, as_batch
+
+__all__ = ["Controller", "RegionPolicyController", "as_batch"]

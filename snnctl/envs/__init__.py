@@ -1,0 +1,17 @@
+"""Simulated ball-on-plate: parameters, the one physics step, observers, the decision problem
+and the Gymnasium environments."""
+
+from .ball_on_plate import BallOnPlateEnv, BallOnPlateVectorEnv, PlateBatch, make_params
+from .decision import DecisionParams, axis_reward, decode_action, discretise
+from .observer import ObserverState, observer_init, observer_update
+from .params import PlantParams
+from .physics import NoiseStreams, PlantState, StepNoise, initial_state, measure, plant_step
+
+ENV_ID = "snnctl/BallOnPlate-v0"
+
+__all__ = [
+    "ENV_ID", "BallOnPlateEnv", "BallOnPlateVectorEnv", "PlateBatch", "make_params",
+    "DecisionParams", "axis_reward", "decode_action", "discretise", "ObserverState",
+    "observer_init", "observer_update", "PlantParams", "NoiseStreams", "PlantState",
+    "StepNoise", "initial_state", "measure", "plant_step",
+]

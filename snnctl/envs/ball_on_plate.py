@@ -1,0 +1,348 @@
+"""Gymnasium environments of the simulated ball-on-plate: one plate, and N plates at once.
+
+Both are thin wrappers around :class:`PlateBatch`, which owns the state of B plates and calls
+the one physics step (:func:`snnctl.envs.physics.plant_step`), the one observer and the one
+decision problem. The single env is a batch of one.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Dict, Optional, Sequence, Tuple
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+
+from . import decision as dp
+from .observer import ObserverState, observer_init, observer_reset, observer_update
+from .params import PlantParams
+from .physics import NoiseStreams, PlantState, initial_state, measure, plant_step
+from .render import render_plate
+
+DEFAULT_MAX_EPISODE_STEPS = 5000
+"""Episode length: 5000 control periods (100 s at 50 Hz), as in the paper."""
+OBS_POS_BOUND_FACTOR = 2.0
+"""Observation bound on the measured position, in half widths (a failing ball overshoots)."""
+OBS_VEL_BOUND_M_S = 5.0
+"""Observation bound on the estimated velocity; estimates are clipped to it."""
+
+
+def make_params(kwargs: Dict[str, Any], params: Optional[PlantParams] = None,
+                decision: Optional[dp.DecisionParams] = None
+                ) -> Tuple[PlantParams, dp.DecisionParams]:
+    """Plant and decision parameters from env keywords, on top of optional base objects.
+
+    Unknown keyword names raise ``ValueError`` listing the allowed ones.
+    """
+    plant_names = set(PlantParams.field_names())
+    decision_names = set(dp.DecisionParams.__dataclass_fields__)
+    unknown = sorted(set(kwargs) - plant_names - decision_names)
+    if unknown:
+        raise ValueError(f"unknown keyword(s) {unknown}; allowed: PlantParams fields "
+                         f"{sorted(plant_names)} and DecisionParams fields "
+                         f"{sorted(decision_names)}")
+    plant_kw = {k: v for k, v in kwargs.items() if k in plant_names}
+    decision_kw = {k: v for k, v in kwargs.items() if k in decision_names}
+    plant = (params or PlantParams()).replace(**plant_kw)
+    dec = (decision or dp.DecisionParams()).replace(**decision_kw)
+    return plant, dec
+
+
+class PlateBatch:
+    """State, noise, observer and reward bookkeeping of B simulated plates (batch first)."""
+
+    def __init__(self, params: PlantParams, decision: dp.DecisionParams, batch: int):
+        if batch < 1:
+            raise ValueError(f"batch={batch!r} must be >= 1")
+        self.params = params
+        self.decision = decision
+        self.batch = int(batch)
+        self.target = np.asarray(params.target_m, dtype=np.float64)
+        placeholder = [np.random.default_rng(0) for _ in range(self.batch)]
+        self.noise = NoiseStreams(params, placeholder)
+        self.state: PlantState = initial_state(params, np.random.default_rng(0), self.batch)
+        self.obs_state: ObserverState = observer_init(params, self.batch)
+        self.pos_meas = self.state.pos_m.copy()
+        self.prev_error = np.zeros((self.batch, 2))
+        self.last_cmd = np.zeros((self.batch, 2))
+        self.steps = np.zeros(self.batch, dtype=np.int64)
+
+    # ---------------------------------------------------------------------------------
+    def reset(self, plates: np.ndarray, generators: Optional[Sequence] = None,
+              init_pos_m: Optional[np.ndarray] = None,
+              init_vel_m_s: Optional[np.ndarray] = None) -> None:
+        """Start new episodes on ``plates`` (indices); draws come from each plate's stream.
+
+        ``generators`` (one per plate in ``plates``) replace the plates' generators first.
+        """
+        plates = np.asarray(plates, dtype=np.int64)
+        if generators is not None:
+            for plate, gen in zip(plates, generators):
+                self.noise.set_generator(int(plate), gen)
+        self.noise.discard(plates)
+        fields = {name: np.array(getattr(self.state, name)) for name in PlantState._fields}
+        for k, plate in enumerate(plates):
+            rng = self.noise.generators[int(plate)]
+            pos = None if init_pos_m is None else np.asarray(init_pos_m)[k:k + 1]
+            vel = None if init_vel_m_s is None else np.asarray(init_vel_m_s)[k:k + 1]
+            one = initial_state(self.params, rng, 1, pos, vel)
+            for name in PlantState._fields:
+                fields[name][plate] = getattr(one, name)[0]
+        self.state = PlantState(**fields)
+        mask = np.zeros(self.batch, dtype=bool)
+        mask[plates] = True
+        self.obs_state = observer_reset(self.obs_state, self.params, mask)
+        self.last_cmd[plates] = 0.0
+        self.steps[plates] = 0
+        meas = self._measure_plates(plates)
+        self.pos_meas[plates] = meas
+        self.obs_state = self._observe(mask, self.pos_meas, np.zeros((self.batch, 2)))
+        self.prev_error[plates] = self.pos_meas[plates] - self.target
+
+    def _measure_plates(self, plates: np.ndarray) -> np.ndarray:
+        """Reading of the initial position of ``plates`` from their own streams."""
+        out = np.empty((len(plates), 2))
+        p = self.params
+        for k, plate in enumerate(plates):
+            rng = self.noise.generators[int(plate)]
+            noise_sn = rng.standard_normal(size=2) if p.pos_noise_std_m > 0 else np.zeros(2)
+            pos = self.state.pos_m[plate] + p.pos_noise_std_m * noise_sn
+            if p.pos_quant_m > 0:
+                pos = np.round(pos / p.pos_quant_m) * p.pos_quant_m
+            out[k] = pos
+        return out
+
+    def _observe(self, mask: np.ndarray, meas: np.ndarray, cmd: np.ndarray) -> ObserverState:
+        updated = observer_update(self.obs_state, meas, cmd, self.params)
+        if mask.all():
+            return updated
+        m = mask[:, None]
+        return ObserverState(est=np.where(m[..., None], updated.est, self.obs_state.est),
+                             cmd_queue_rad=np.where(m[..., None], updated.cmd_queue_rad,
+                                                    self.obs_state.cmd_queue_rad),
+                             started=np.where(mask, updated.started, self.obs_state.started))
+
+    # ---------------------------------------------------------------------------------
+    def step(self, cmd_rad: np.ndarray, active: Optional[np.ndarray] = None
+             ) -> Tuple[np.ndarray, np.ndarray]:
+        """Advance every plate one control period; returns (axis_reward (B,2), failed (B,)).
+
+        Plates outside ``active`` (B,) bool draw no noise (they are about to be reset), so
+        each plate's random stream depends on its own history only.
+        """
+        p = self.params
+        cmd = np.clip(np.asarray(cmd_rad, dtype=np.float64), -p.max_tilt_rad, p.max_tilt_rad)
+        noise = self.noise.next(active)
+        self.state = plant_step(self.state, cmd, p, noise)
+        self.pos_meas = measure(self.state, p, noise)
+        self.obs_state = observer_update(self.obs_state, self.pos_meas, cmd, p)
+        self.last_cmd = cmd
+        self.steps += 1
+        error = self.pos_meas - self.target
+        failed = self.state.failed
+        reward = dp.axis_reward(self.prev_error, error, failed[:, None], self.decision)
+        self.prev_error = error
+        return reward, failed
+
+    # ---------------------------------------------------------------------------------
+    def observation(self) -> np.ndarray:
+        """(B, 4) float32 [x_m, y_m, vx_m_s, vy_m_s]: measured position, observed velocity."""
+        bound = OBS_POS_BOUND_FACTOR * self.params.half_width_m
+        pos = np.clip(self.pos_meas, -bound, bound)
+        vel = np.clip(self.obs_state.est[..., 1], -OBS_VEL_BOUND_M_S, OBS_VEL_BOUND_M_S)
+        return np.concatenate([pos, vel], axis=1).astype(np.float32)
+
+    def discrete_state(self) -> np.ndarray:
+        """(B, 2) per-axis discrete state of the controller's view (measured e, observed v)."""
+        return dp.discretise(self.pos_meas - self.target, self.obs_state.est[..., 1],
+                             self.decision)
+
+    def info(self) -> Dict[str, np.ndarray]:
+        """Per-plate diagnostics, batch first."""
+        err_true = self.state.pos_m - self.target
+        return {
+            "pos_m": self.state.pos_m.copy(),
+            "vel_m_s": self.state.vel_m_s.copy(),
+            "tilt_rad": self.state.tilt_rad.copy(),
+            "cmd_rad": self.last_cmd.copy(),
+            "t_s": self.state.t_s.copy(),
+            "state": self.discrete_state(),
+            "in_target": np.all(np.abs(err_true) <= self.decision.d_target_m, axis=1),
+        }
+
+
+def _spaces(params: PlantParams) -> Tuple[spaces.Box, spaces.Box]:
+    pos_b = OBS_POS_BOUND_FACTOR * params.half_width_m
+    high = np.array([pos_b, pos_b, OBS_VEL_BOUND_M_S, OBS_VEL_BOUND_M_S], dtype=np.float32)
+    obs = spaces.Box(-high, high, dtype=np.float32)
+    act = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
+    return obs, act
+
+
+class BallOnPlateEnv(gym.Env):
+    """A ball rolling on a plate tilted about two axes by two servos.
+
+    ## Action space
+    ``Box(-1, 1, (2,), float32)``: the tilt command of the x and y axes as a fraction of
+    ``max_tilt_rad`` (default 0.10 rad). A positive tilt accelerates the ball toward +.
+    The command takes effect after ``delay_steps`` control periods through a servo with lag,
+    rate limit and dead band.
+
+    ## Observation space
+    ``Box`` float32 ``[x_m, y_m, vx_m_s, vy_m_s]``: the touch-screen position (noisy,
+    quantised; bounds +-2*half_width_m) and the observer's velocity estimate (bounds +-5 m/s).
+
+    ## Rewards
+    The sum over the two axes of the paper's shaped per-axis reward
+    (:mod:`snnctl.envs.decision`): +reward_target in the target region, +reward_toward when the
+    error shrank, -penalty_away_near/-penalty_away_far when it did not, -penalty_fail when the
+    ball leaves the movement space. ``info["axis_reward"]`` gives the per-axis values.
+
+    ## Starting state
+    Ball at rest (``init_vel_max_m_s=0``) at ``init_pos_m``, or, when None, per axis at
+    |error| uniform in [``init_pos_min_m``, ``init_pos_max_m``] with a random sign; plate level.
+
+    ## Episode end
+    Terminated when the ball leaves |x| or |y| > ``half_width_m`` (not with ``walls=True``).
+    Truncated after 5000 steps (``max_episode_steps`` of the registration).
+
+    ## Arguments
+    Any :class:`~snnctl.envs.PlantParams` field and any
+    :class:`~snnctl.envs.decision.DecisionParams` field as a keyword, e.g.
+    ``gymnasium.make("snnctl/BallOnPlate-v0", delay_steps=2, observer="lowpass")``, or
+    ``params=PlantParams(...)`` / ``decision=DecisionParams(...)`` objects;
+    ``render_mode="rgb_array"`` draws the plate from above.
+
+    ## Info
+    ``pos_m``, ``vel_m_s`` (true state), ``tilt_rad`` (servo angle), ``cmd_rad`` (sent
+    command), ``t_s``, ``state`` (per-axis discrete state), ``axis_reward``, ``in_target``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, render_mode: Optional[str] = None, params: Optional[PlantParams] = None,
+                 decision: Optional[dp.DecisionParams] = None, **kwargs: Any):
+        self.params, self.decision = make_params(kwargs, params, decision)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode={render_mode!r} is not supported; allowed: "
+                             f"{self.metadata['render_modes']} or None")
+        self.render_mode = render_mode
+        self.observation_space, self.action_space = _spaces(self.params)
+        self.batch = PlateBatch(self.params, self.decision, 1)
+        self._needs_reset = True
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None):
+        """Start an episode. ``options`` may give ``init_pos_m`` / ``init_vel_m_s``."""
+        super().reset(seed=seed)
+        options = options or {}
+        pos = options.get("init_pos_m")
+        vel = options.get("init_vel_m_s")
+        for name, val in (("init_pos_m", pos), ("init_vel_m_s", vel)):
+            if val is not None and (np.shape(val) != (2,) or not np.all(np.isfinite(val))):
+                raise ValueError(f"options[{name!r}]={val!r} must be a finite pair (x, y)")
+        self.batch.reset(np.array([0]), generators=[self.np_random],
+                         init_pos_m=None if pos is None else np.asarray(pos)[None],
+                         init_vel_m_s=None if vel is None else np.asarray(vel)[None])
+        self._needs_reset = False
+        return self.batch.observation()[0], self._info(np.zeros((1, 2)))
+
+    def _info(self, axis_reward: np.ndarray) -> Dict[str, Any]:
+        info = {k: v[0] for k, v in self.batch.info().items()}
+        info["axis_reward"] = axis_reward[0]
+        return info
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64).reshape(1, 2)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action={action!r} must be finite")
+        cmd = np.clip(a, -1.0, 1.0) * self.params.max_tilt_rad
+        axis_reward, failed = self.batch.step(cmd)
+        obs = self.batch.observation()[0]
+        return obs, float(axis_reward.sum()), bool(failed[0]), False, self._info(axis_reward)
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return render_plate(self.batch.state.pos_m[0], self.params.target_m,
+                            self.params.half_width_m, self.decision)
+
+
+class BallOnPlateVectorEnv(gym.vector.VectorEnv):
+    """N independent plates stepped in one array operation (not N Python envs).
+
+    Plate i reproduces a single :class:`BallOnPlateEnv` reset with ``seed + i`` bit for bit.
+    Autoreset: next-step (a plate that ended is reset by the following ``step`` call, which
+    ignores its action and returns the first observation with reward 0).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50,
+                "autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, max_episode_steps: int = DEFAULT_MAX_EPISODE_STEPS,
+                 render_mode: Optional[str] = None, params: Optional[PlantParams] = None,
+                 decision: Optional[dp.DecisionParams] = None, **kwargs: Any):
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r} must be an integer >= 1")
+        if max_episode_steps is not None and max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps={max_episode_steps!r} must be >= 1 or None")
+        single = BallOnPlateEnv(render_mode=render_mode, params=params, decision=decision,
+                                **kwargs)
+        self.params, self.decision = single.params, single.decision
+        self.num_envs = num_envs
+        self.max_episode_steps = max_episode_steps
+        self.render_mode = render_mode
+        self.single_observation_space = single.observation_space
+        self.single_action_space = single.action_space
+        self.observation_space = gym.vector.utils.batch_space(single.observation_space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(single.action_space, num_envs)
+        self.batch = PlateBatch(self.params, self.decision, num_envs)
+        self._autoreset = np.zeros(num_envs, dtype=bool)
+        self._seed: Optional[int] = None
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None):
+        """Reset every plate; plate i is seeded with ``seed + i``."""
+        if seed is not None:
+            self._np_random, self._np_random_seed = seeding.np_random(seed)
+            gens = [seeding.np_random(seed + i)[0] for i in range(self.num_envs)]
+        else:
+            gens = [seeding.np_random()[0] for _ in range(self.num_envs)]
+        options = options or {}
+        self.batch.reset(np.arange(self.num_envs), generators=gens,
+                         init_pos_m=options.get("init_pos_m"),
+                         init_vel_m_s=options.get("init_vel_m_s"))
+        self._autoreset[:] = False
+        return self.batch.observation(), self._info(np.zeros((self.num_envs, 2)))
+
+    def _info(self, axis_reward: np.ndarray) -> Dict[str, Any]:
+        info = self.batch.info()
+        info["axis_reward"] = axis_reward
+        return info
+
+    def step(self, actions):
+        a = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2)
+        if not np.all(np.isfinite(a)):
+            raise ValueError("actions must be finite")
+        cmd = np.clip(a, -1.0, 1.0) * self.params.max_tilt_rad
+        resetting = np.flatnonzero(self._autoreset)
+        axis_reward, failed = self.batch.step(cmd, active=~self._autoreset)
+        if resetting.size:
+            self.batch.reset(resetting)
+            axis_reward[resetting] = 0.0
+        terminated = failed.copy()
+        terminated[resetting] = False
+        if self.max_episode_steps is not None:
+            truncated = (self.batch.steps >= self.max_episode_steps) & ~terminated
+        else:
+            truncated = np.zeros(self.num_envs, dtype=bool)
+        self._autoreset = terminated | truncated
+        return (self.batch.observation(), axis_reward.sum(axis=1), terminated, truncated,
+                self._info(axis_reward))
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        return np.stack([render_plate(self.batch.state.pos_m[i], self.params.target_m,
+                                      self.params.half_width_m, self.decision)
+                         for i in range(self.num_envs)])

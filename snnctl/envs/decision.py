@@ -1,0 +1,172 @@
+"""The paper's per-axis decision problem: discrete states, two actions, the shaped reward.
+
+Used by the spiking controller (its input encoding and reward) and by the envs (``info``).
+
+Regions by the error e = position - target, per axis::
+
+    far-  | near- | target | near+ | far+
+         -d_near -d_target  d_target  d_near
+
+Outside the target each region splits by direction: *toward* the target (e*v < 0 and
+|v| > ``vel_deadband_m_s``) or *away* (otherwise). With ``state_space=10`` the target region
+splits by the sign of the velocity (moving toward - or toward +), so that a two-action policy
+can oppose the motion inside the target. State indices (9 states)::
+
+    0 far-/toward  1 far-/away  2 near-/toward  3 near-/away  4 target
+    5 near+/toward 6 near+/away 7 far+/toward   8 far+/away
+
+(10 states: 4 target/moving-, 5 target/moving+ (v >= 0), and the positive side shifts to 6..9.)
+
+Actions: 0 accelerates the ball toward -, 1 toward +. The tilt magnitude per region is the
+decoder setting ``tilt_target_rad``, ``tilt_near_rad``, ``tilt_far_rad``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Tuple
+
+import numpy as np
+
+STATE_SPACES = (9, 10)
+N_ACTIONS = 2
+
+# Region codes (internal).
+FAR_NEG, NEAR_NEG, TARGET, NEAR_POS, FAR_POS = range(5)
+
+
+@dataclass(frozen=True)
+class DecisionParams:
+    """Thresholds, rewards and decoder magnitudes of the per-axis decision problem."""
+
+    state_space: int = 9
+    """9: the paper's states; 10: the target region also split by direction."""
+    d_target_m: float = 0.01
+    """Half width of the target region (|e| <= d_target)."""
+    d_near_m: float = 0.04
+    """Outer bound of the near regions (d_target < |e| <= d_near)."""
+    vel_deadband_m_s: float = 0.005
+    """|v| at or below this counts as *away* (not approaching), so noise does not flip it."""
+    reward_target: float = 1.0
+    """Reward while the ball is in the target region."""
+    reward_toward: float = 0.5
+    """Reward outside the target when |e| decreased over the step."""
+    penalty_away_near: float = 0.5
+    """Penalty (subtracted) in a near region when |e| did not decrease."""
+    penalty_away_far: float = 1.0
+    """Penalty (subtracted) in a far region when |e| did not decrease."""
+    penalty_fail: float = 5.0
+    """Penalty (subtracted) when the ball leaves the movement space."""
+    tilt_target_rad: float = 0.003
+    """Decoder: tilt magnitude of an action taken in the target region."""
+    tilt_near_rad: float = 0.006
+    """Decoder: tilt magnitude of an action taken in a near region."""
+    tilt_far_rad: float = 0.015
+    """Decoder: tilt magnitude of an action taken in a far region."""
+
+    def __post_init__(self) -> None:
+        if self.state_space not in STATE_SPACES:
+            raise ValueError(f"state_space={self.state_space!r} is not allowed; "
+                             f"allowed: {STATE_SPACES}")
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name != "state_space" and (not isinstance(v, (int, float)) or v < 0
+                                            or not np.isfinite(v)):
+                raise ValueError(f"{f.name}={v!r} must be a finite number >= 0")
+        if not 0 < self.d_target_m < self.d_near_m:
+            raise ValueError(f"need 0 < d_target_m < d_near_m; got d_target_m="
+                             f"{self.d_target_m!r}, d_near_m={self.d_near_m!r}")
+
+    @property
+    def n_states(self) -> int:
+        return self.state_space
+
+    def replace(self, **changes) -> "DecisionParams":
+        return dataclasses.replace(self, **changes)
+
+
+def region(error_m: np.ndarray, params: DecisionParams) -> np.ndarray:
+    """Region code (FAR_NEG .. FAR_POS) of each error, same shape as ``error_m``."""
+    e = np.asarray(error_m)
+    out = np.full(e.shape, TARGET, dtype=np.int64)
+    out = np.where(e > params.d_target_m, NEAR_POS, out)
+    out = np.where(e > params.d_near_m, FAR_POS, out)
+    out = np.where(e < -params.d_target_m, NEAR_NEG, out)
+    out = np.where(e < -params.d_near_m, FAR_NEG, out)
+    return out
+
+
+def discretise(error_m: np.ndarray, vel_m_s: np.ndarray, params: DecisionParams) -> np.ndarray:
+    """Discrete state index of each (error, velocity) pair, any shape (int64)."""
+    e = np.asarray(error_m, dtype=np.float64)
+    v = np.asarray(vel_m_s, dtype=np.float64)
+    reg = region(e, params)
+    away = ((e * v) >= 0) | (np.abs(v) <= params.vel_deadband_m_s)
+    away = away.astype(np.int64)
+    # Index of the first state of each region: [far-, near-, target, near+, far+].
+    if params.state_space == 9:
+        base = np.array([0, 2, 4, 5, 7])
+        return base[reg] + np.where(reg != TARGET, away, 0)
+    base = np.array([0, 2, 4, 6, 8])
+    moving_pos = (v >= 0).astype(np.int64)
+    return base[reg] + np.where(reg != TARGET, away, moving_pos)
+
+
+def state_region(state: np.ndarray, params: DecisionParams) -> np.ndarray:
+    """Region code of each discrete state index."""
+    s = np.asarray(state)
+    if params.state_space == 9:
+        table = np.array([FAR_NEG, FAR_NEG, NEAR_NEG, NEAR_NEG, TARGET,
+                          NEAR_POS, NEAR_POS, FAR_POS, FAR_POS])
+    else:
+        table = np.array([FAR_NEG, FAR_NEG, NEAR_NEG, NEAR_NEG, TARGET, TARGET,
+                          NEAR_POS, NEAR_POS, FAR_POS, FAR_POS])
+    return table[s]
+
+
+def axis_reward(prev_error_m: np.ndarray, error_m: np.ndarray, failed: np.ndarray,
+                params: DecisionParams) -> np.ndarray:
+    """Shaped per-axis reward of one step, same shape as ``error_m``.
+
+    +reward_target in the target region; otherwise +reward_toward if |e| decreased, else
+    -penalty_away_near / -penalty_away_far by region; -penalty_fail where ``failed``
+    (broadcast against ``error_m``).
+    """
+    e = np.asarray(error_m, dtype=np.float64)
+    reg = region(e, params)
+    closer = np.abs(e) < np.abs(np.asarray(prev_error_m, dtype=np.float64))
+    far = (reg == FAR_NEG) | (reg == FAR_POS)
+    away_penalty = np.where(far, params.penalty_away_far, params.penalty_away_near)
+    r = np.where(reg == TARGET, params.reward_target,
+                 np.where(closer, params.reward_toward, -away_penalty))
+    return np.where(np.broadcast_to(failed, e.shape), -params.penalty_fail, r)
+
+
+def decode_action(action: np.ndarray, state: np.ndarray, params: DecisionParams) -> np.ndarray:
+    """Tilt command (rad) of each discrete action in its state: sign by action, size by region."""
+    reg = state_region(state, params)
+    mags = np.array([params.tilt_far_rad, params.tilt_near_rad, params.tilt_target_rad,
+                     params.tilt_near_rad, params.tilt_far_rad])
+    sign = np.where(np.asarray(action) == 1, 1.0, -1.0)
+    return sign * mags[reg]
+
+
+def correct_action(state: np.ndarray, params: DecisionParams) -> np.ndarray:
+    """A reference policy for tests and for measuring learning (no learner uses it).
+
+    Outside the target: the action that accelerates the ball toward the target. In the
+    10-state target: the action that opposes the motion. The 9-state target state has no
+    single right action; it maps to 0.
+    """
+    s = np.asarray(state)
+    reg = state_region(s, params)
+    neg_side = (reg == FAR_NEG) | (reg == NEAR_NEG)
+    act = np.where(neg_side, 1, 0)
+    if params.state_space == 10:
+        act = np.where(s == 4, 1, act)
+    return act
+
+
+def region_tuple() -> Tuple[str, ...]:
+    return ("far-", "near-", "target", "near+", "far+")

@@ -1,0 +1,141 @@
+"""Velocity observers: the one implementation used by the simulated and the hardware envs.
+
+Velocity is never measured; it is estimated from successive touch-screen positions.
+
+* ``lowpass``: a finite difference of successive positions through a first-order low-pass
+  filter with time constant ``lowpass_tau_s``.
+* ``kalman``: a steady-state Kalman filter per axis on (position, velocity, tilt) with the
+  commanded tilt as input. Its model is the linearised plant with the servo lag and the
+  command delay (a delay line of past commands): tilt_{k+1} = tilt_k + (1-exp(-T/tau))(u_k - tilt_k),
+  v_{k+1} = v_k + T*g/(1+kappa)*tilt_k, p_{k+1} = p_k + T*v_k + T^2/2*g/(1+kappa)*tilt_k.
+  Unmodelled friction and kicks enter as process noise ``kalman_accel_std_m_s2``.
+
+Both are batch-first: state arrays are (B, 2) per estimated quantity.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg
+
+from .params import PlantParams
+
+FLOAT = np.float64
+
+
+class ObserverState(NamedTuple):
+    """Explicit observer state of B plates."""
+
+    est: np.ndarray
+    """(B, 2, 3) estimate per axis of (position m, velocity m/s, tilt rad)."""
+    cmd_queue_rad: np.ndarray
+    """(B, delay_steps, 2) commands sent but not yet applied, oldest first."""
+    started: np.ndarray
+    """(B,) bool: a first measurement has been seen."""
+
+
+class KalmanModel(NamedTuple):
+    """Matrices of the per-axis linear model and its steady-state Kalman gain."""
+
+    A: np.ndarray  # (3, 3)
+    B: np.ndarray  # (3,)
+    C: np.ndarray  # (3,)
+    K: np.ndarray  # (3,) steady-state gain (predicted -> filtered)
+
+
+_MODELS: dict = {}
+
+
+def kalman_model(params: PlantParams) -> KalmanModel:
+    """The per-axis (position, velocity, tilt) model of ``params`` and its Kalman gain."""
+    key = (params.control_period_s, params.servo_tau_s, params.gravity_m_s2,
+           params.inertia_factor, params.pos_noise_std_m, params.pos_quant_m,
+           params.kalman_accel_std_m_s2, params.kalman_tilt_std_rad)
+    if key in _MODELS:
+        return _MODELS[key]
+    T = params.control_period_s
+    g = params.drive_gain_m_s2_rad
+    lag = 1.0 - math.exp(-T / params.servo_tau_s) if params.servo_tau_s > 0 else 1.0
+    A = np.array([[1.0, T, 0.5 * T * T * g],
+                  [0.0, 1.0, T * g],
+                  [0.0, 0.0, 1.0 - lag]])
+    B = np.array([0.0, 0.0, lag])
+    C = np.array([1.0, 0.0, 0.0])
+    qa = params.kalman_accel_std_m_s2
+    G = np.array([0.5 * T * T, T, 0.0])
+    Q = qa * qa * np.outer(G, G) + np.diag([0.0, 0.0, params.kalman_tilt_std_rad ** 2])
+    # Measurement noise: Gaussian noise plus uniform quantisation error (q^2/12).
+    R = params.pos_noise_std_m ** 2 + params.pos_quant_m ** 2 / 12.0
+    R = max(R, 1e-12)
+    Q = Q + np.eye(3) * 1e-16
+    P = scipy.linalg.solve_discrete_are(A.T, C[:, None], Q, np.array([[R]]))
+    K = (P @ C) / (C @ P @ C + R)
+    model = KalmanModel(A=A, B=B, C=C, K=K)
+    _MODELS[key] = model
+    return model
+
+
+def observer_init(params: PlantParams, batch: int) -> ObserverState:
+    """Observer state before the first measurement."""
+    return ObserverState(est=np.zeros((batch, 2, 3), dtype=FLOAT),
+                         cmd_queue_rad=np.zeros((batch, params.delay_steps, 2), dtype=FLOAT),
+                         started=np.zeros(batch, dtype=bool))
+
+
+def observer_reset(state: ObserverState, params: PlantParams, mask: np.ndarray) -> ObserverState:
+    """Forget everything for the plates where ``mask`` (B,) is True."""
+    fresh = observer_init(params, int(mask.sum()))
+    est = state.est.copy()
+    queue = state.cmd_queue_rad.copy()
+    started = state.started.copy()
+    est[mask] = fresh.est
+    queue[mask] = fresh.cmd_queue_rad
+    started[mask] = False
+    return ObserverState(est=est, cmd_queue_rad=queue, started=started)
+
+
+def observer_update(state: ObserverState, pos_meas_m: np.ndarray, cmd_rad: np.ndarray,
+                    params: PlantParams) -> ObserverState:
+    """Take the position measured at the end of a control period.
+
+    Args:
+        state: observer state.
+        pos_meas_m: (B, 2) measured position.
+        cmd_rad: (B, 2) tilt command sent at the start of the period that just ended
+            (the observer applies its own delay line of ``delay_steps`` periods).
+        params: the nominal plant parameters the observer's model is built from.
+    """
+    cmd = np.clip(np.asarray(cmd_rad, dtype=FLOAT), -params.max_tilt_rad, params.max_tilt_rad)
+    if params.delay_steps > 0:
+        applied = state.cmd_queue_rad[:, 0, :]
+        queue = np.concatenate([state.cmd_queue_rad[:, 1:, :], cmd[:, None, :]], axis=1)
+    else:
+        applied, queue = cmd, state.cmd_queue_rad
+    est = state.est
+    z = np.asarray(pos_meas_m, dtype=FLOAT)
+    T = params.control_period_s
+    if params.observer == "kalman":
+        m = kalman_model(params)
+        pred = est @ m.A.T + applied[..., None] * m.B
+        innov = z - pred[..., 0]
+        new = pred + innov[..., None] * m.K
+    else:
+        alpha = 1.0 - math.exp(-T / params.lowpass_tau_s)
+        v_fd = (z - est[..., 0]) / T
+        v = est[..., 1] + alpha * (v_fd - est[..., 1])
+        new = np.stack([z, v, applied], axis=-1)
+    # The first measurement initialises the position; velocity and tilt start at zero.
+    first = ~state.started
+    if first.any():
+        init = np.zeros_like(new)
+        init[..., 0] = z
+        new = np.where(first[:, None, None], init, new)
+    return ObserverState(est=new, cmd_queue_rad=queue, started=np.ones_like(state.started))
+
+
+def observer_estimate(state: ObserverState, pos_meas_m: np.ndarray):
+    """(position, velocity) the controller sees: the measured position, estimated velocity."""
+    return pos_meas_m, state.est[..., 1]
