@@ -106,9 +106,9 @@ class PlantParams:
     observer: str = "kalman"
     """Velocity observer: "kalman" (position, velocity, tilt; uses the commanded tilt) or
     "lowpass" (first-order low-passed finite difference)."""
-    lowpass_tau_s: float = 0.03
+    lowpass_tau_s: float = 0.05
     """Time constant of the low-pass observer's filter."""
-    kalman_accel_std_m_s2: float = 0.05
+    kalman_accel_std_m_s2: float = 0.1
     """Kalman process noise: std of the unmodelled ball acceleration (friction, kicks)."""
     kalman_tilt_std_rad: float = 0.001
     """Kalman process noise: std of the unmodelled tilt change per control period."""

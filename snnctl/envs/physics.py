@@ -246,8 +246,9 @@ def plant_step(state: PlantState, cmd_rad: np.ndarray, params: PlantParams,
     fmap = friction_map(params)
     rolling = params.rolling_resistance * g * dt
     hw = params.half_width_m
-    for _ in range(params.substeps):
-        t = t + dt
+    t0 = state.t_s
+    for k in range(params.substeps):
+        t = t0 + (k + 1) * dt
         if servo_moving:
             step = np.minimum(np.maximum((goal - tilt) * lag, -max_step), max_step)
             tilt = tilt + step

@@ -1,0 +1,385 @@
+"""PPO baseline: stable-baselines3 ``PPO("MlpPolicy")``, unforked, on the project's plant.
+
+Training runs on the project's own vector backend (:class:`snnctl.envs.PlateBatch`, the state
+of N plates stepped in one array operation, which :class:`snnctl.envs.BallOnPlateVectorEnv`
+wraps) through :class:`PlateVecEnv`, a thin adapter to SB3's ``VecEnv`` interface. The adapter
+exists because SB3 expects *same-step* autoreset (the reset observation is returned with
+``info["terminal_observation"]``) while the gymnasium vector env uses next-step autoreset; it
+calls the same physics, observer and decision code (``PlateBatch.step`` / ``reset``) and
+nothing else. Plate i is seeded with ``seed + i`` exactly as the vector env does.
+
+Observations reach the MLP divided by fixed scales (:class:`ScaledObsExtractor`, part of the
+saved policy, so a reloaded model takes raw env observations). Evaluation is always on the
+unmodified env; the training reward is the env reward unless ``PPOConfig.reward`` says
+otherwise (:data:`REWARDS`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+
+from snnctl.controllers.base import as_batch
+from snnctl.envs import decision as dp
+from snnctl.envs.ball_on_plate import BallOnPlateEnv, PlateBatch
+from snnctl.envs.params import PlantParams
+
+MODEL_FILENAME = "ppo_model.zip"
+"""File name of the saved SB3 model inside the run folder."""
+TB_DIRNAME = "tb"
+"""TensorBoard folder inside the run folder."""
+REWARDS = ("env", "error")
+"""Training rewards: "env" = the env's shaped reward (sum of ``info["axis_reward"]``);
+"error" = the env reward minus ``error_penalty_per_m`` times the true radial error (m) per step
+(a dense term that rewards precision inside the target region too)."""
+ACTIVATIONS = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}
+"""Allowed ``PPOConfig.activation`` names."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Every SB3 PPO hyperparameter this baseline sets, plus the training setup.
+
+    SB3 defaults where they serve; the tuned values are marked "tuned" with the reason.
+    """
+
+    total_timesteps: int = 300_000
+    """Training budget in environment steps (all plates together). Tuned: the default trains
+    in under 10 minutes on the shared 2-core machine (measured with
+    ``benchmarks/bench_baselines.py``)."""
+    seed: int = 42
+    """Seed of SB3 (torch, numpy, action space) and of the training plates (plate i: seed+i)."""
+    n_envs: int = 8
+    """Training plates stepped together."""
+    train_episode_steps: int = 500
+    """Training episodes are truncated after this many control periods (10 s; tuned: more
+    resets give more varied starting states than 5000-step episodes; SB3 bootstraps through
+    the truncation). Evaluation episodes keep the env's 5000 steps."""
+    reward: str = "env"
+    """Training reward, one of :data:`REWARDS`."""
+    error_penalty_per_m: float = 10.0
+    """Weight of the radial error in the "error" reward, per metre per step."""
+    learning_rate: float = 3e-4
+    """Adam step size (SB3 default)."""
+    n_steps: int = 256
+    """Rollout length per plate; rollout = n_steps*n_envs = 2048 (SB3's default rollout)."""
+    batch_size: int = 256
+    """Minibatch size (tuned from SB3's 64: 4x fewer gradient steps per rollout, faster)."""
+    n_epochs: int = 10
+    """Passes over each rollout (SB3 default)."""
+    gamma: float = 0.99
+    """Discount (SB3 default; horizon about 100 steps = 2 s)."""
+    gae_lambda: float = 0.95
+    """GAE lambda (SB3 default)."""
+    clip_range: float = 0.2
+    """PPO clip range (SB3 default)."""
+    ent_coef: float = 0.0
+    """Entropy bonus (SB3 default)."""
+    vf_coef: float = 0.5
+    """Value loss weight (SB3 default)."""
+    max_grad_norm: float = 0.5
+    """Gradient clipping (SB3 default)."""
+    log_std_init: float = -1.0
+    """Initial log std of the Gaussian policy (tuned from 0: std 0.37 of full tilt instead of
+    1.0 keeps the exploring ball on the plate)."""
+    net_arch_pi: Tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the policy network (SB3 default)."""
+    net_arch_vf: Tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the value network (SB3 default)."""
+    activation: str = "tanh"
+    """Hidden activation, one of :data:`ACTIVATIONS` (SB3 default tanh)."""
+    obs_pos_scale_m: float = 0.05
+    """Positions are divided by this before the MLP (inputs of order 1)."""
+    obs_vel_scale_m_s: float = 0.2
+    """Velocities are divided by this before the MLP."""
+    torch_threads: int = 1
+    """``torch.set_num_threads`` during training (the machine's cores are shared)."""
+    log_interval: int = 1
+    """SB3 logs every this many rollouts."""
+
+    def __post_init__(self) -> None:
+        for name in ("total_timesteps", "n_envs", "train_episode_steps", "n_steps",
+                     "batch_size", "n_epochs", "torch_threads", "log_interval"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name}={v!r} must be an integer >= 1")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
+            raise ValueError(f"seed={self.seed!r} must be an integer")
+        positive = ("learning_rate", "clip_range", "obs_pos_scale_m", "obs_vel_scale_m_s")
+        for name in positive:
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{name}={v!r} must be a finite number > 0")
+        for name in ("ent_coef", "vf_coef", "max_grad_norm", "error_penalty_per_m"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise ValueError(f"{name}={v!r} must be a finite number >= 0")
+        for name in ("gamma", "gae_lambda"):
+            v = getattr(self, name)
+            if not 0 < v <= 1:
+                raise ValueError(f"{name}={v!r} must be in (0, 1]")
+        if not np.isfinite(self.log_std_init):
+            raise ValueError(f"log_std_init={self.log_std_init!r} must be finite")
+        for name in ("net_arch_pi", "net_arch_vf"):
+            arch = tuple(getattr(self, name))
+            if not all(isinstance(n, int) and n >= 1 for n in arch):
+                raise ValueError(f"{name}={arch!r} must be a tuple of layer sizes >= 1")
+            object.__setattr__(self, name, arch)
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"activation={self.activation!r} is unknown; allowed: "
+                             f"{sorted(ACTIVATIONS)}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"reward={self.reward!r} is unknown; allowed: {REWARDS}")
+        if (self.n_steps * self.n_envs) % self.batch_size != 0:
+            raise ValueError(f"batch_size={self.batch_size!r} must divide the rollout "
+                             f"n_steps*n_envs={self.n_steps * self.n_envs}")
+
+    def replace(self, **changes: Any) -> "PPOConfig":
+        return dataclasses.replace(self, **changes)
+
+
+class ScaledObsExtractor(BaseFeaturesExtractor):
+    """Divides the raw observation ``[x_m, y_m, vx_m_s, vy_m_s]`` by fixed scales.
+
+    Part of the policy (saved with the model), so a reloaded model takes raw observations.
+    """
+
+    def __init__(self, observation_space: spaces.Box, pos_scale_m: float = 0.05,
+                 vel_scale_m_s: float = 0.2):
+        super().__init__(observation_space, features_dim=int(np.prod(observation_space.shape)))
+        scale = torch.tensor([pos_scale_m, pos_scale_m, vel_scale_m_s, vel_scale_m_s],
+                             dtype=torch.float32)
+        self.register_buffer("inv_scale", 1.0 / scale)
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return observations.flatten(1) * self.inv_scale
+
+
+class PlateVecEnv(VecEnv):
+    """SB3 ``VecEnv`` over :class:`PlateBatch` (N plates, one array operation per step).
+
+    Same-step autoreset: an ended plate is reset at once; its last observation is in
+    ``info["terminal_observation"]`` and ``info["TimeLimit.truncated"]`` marks truncations.
+    Each step's info also has ``in_target`` (bool) and ``pos_error_m`` (true radial error).
+    """
+
+    def __init__(self, plant: PlantParams, decision: dp.DecisionParams, n_envs: int,
+                 max_episode_steps: Optional[int], reward: str = "env",
+                 error_penalty_per_m: float = 0.0):
+        if reward not in REWARDS:
+            raise ValueError(f"reward={reward!r} is unknown; allowed: {REWARDS}")
+        single = BallOnPlateEnv(params=plant, decision=decision)
+        super().__init__(n_envs, single.observation_space, single.action_space)
+        self.plant, self.decision = plant, decision
+        self.max_episode_steps = max_episode_steps
+        self.reward_mode = reward
+        self.error_penalty_per_m = float(error_penalty_per_m)
+        self.batch = PlateBatch(plant, decision, n_envs)
+        self.target = np.asarray(plant.target_m, dtype=np.float64)
+        self._actions = np.zeros((n_envs, 2))
+        self._started = False
+
+    def reset(self) -> np.ndarray:
+        gens = [seeding.np_random(s)[0] for s in self._seeds]
+        self.batch.reset(np.arange(self.num_envs), generators=gens)
+        self._reset_seeds()
+        self._reset_options()
+        self._started = True
+        return self.batch.observation()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, 2)
+
+    def step_wait(self):
+        a = self._actions
+        if not np.all(np.isfinite(a)):
+            raise ValueError("actions must be finite")
+        cmd = np.clip(a, -1.0, 1.0) * self.plant.max_tilt_rad
+        axis_reward, failed = self.batch.step(cmd)
+        obs = self.batch.observation()
+        err = self.batch.state.pos_m - self.target
+        radial = np.sqrt((err ** 2).sum(axis=1))
+        in_target = np.all(np.abs(err) <= self.decision.d_target_m, axis=1)
+        reward = axis_reward.sum(axis=1)
+        if self.reward_mode == "error":
+            reward = reward - self.error_penalty_per_m * radial
+        terminated = failed.copy()
+        if self.max_episode_steps is not None:
+            truncated = (self.batch.steps >= self.max_episode_steps) & ~terminated
+        else:
+            truncated = np.zeros(self.num_envs, dtype=bool)
+        dones = terminated | truncated
+        infos: List[Dict[str, Any]] = [
+            {"in_target": bool(in_target[i]), "pos_error_m": float(radial[i])}
+            for i in range(self.num_envs)]
+        ended = np.flatnonzero(dones)
+        if ended.size:
+            for i in ended:
+                infos[i]["terminal_observation"] = obs[i].copy()
+                infos[i]["TimeLimit.truncated"] = bool(truncated[i])
+            self.batch.reset(ended)
+            obs = self.batch.observation()
+        return obs, reward.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def get_attr(self, attr_name: str, indices=None) -> List[Any]:
+        idx = list(self._get_indices(indices))
+        if attr_name == "render_mode":
+            return [None] * len(idx)
+        return [getattr(self, attr_name)] * len(idx)
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs):
+        raise AttributeError(f"PlateVecEnv has no per-plate env method {method_name!r}")
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> List[bool]:
+        return [False] * len(list(self._get_indices(indices)))
+
+
+class TrainingMetricsCallback(BaseCallback):
+    """Logs the true position error and the time in target of the training plates.
+
+    Per rollout: ``train_env/pos_error_mm`` (mean radial error over all plates and steps) and
+    ``train_env/time_in_target`` (fraction of steps with both axes inside the target region)
+    go to SB3's logger (TensorBoard); :attr:`curve` keeps
+    ``(num_timesteps, pos_error_mm, time_in_target)`` per rollout.
+    """
+
+    def __init__(self, verbose: int = 0):
+        super().__init__(verbose)
+        self.curve: List[Tuple[int, float, float]] = []
+        self._err_sum = 0.0
+        self._in_sum = 0.0
+        self._count = 0
+
+    def _on_step(self) -> bool:
+        infos = self.locals["infos"]
+        self._err_sum += sum(i["pos_error_m"] for i in infos)
+        self._in_sum += sum(i["in_target"] for i in infos)
+        self._count += len(infos)
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self._count == 0:
+            return
+        err_mm = 1000.0 * self._err_sum / self._count
+        frac = self._in_sum / self._count
+        self.logger.record("train_env/pos_error_mm", err_mm)
+        self.logger.record("train_env/time_in_target", frac)
+        self.curve.append((int(self.num_timesteps), float(err_mm), float(frac)))
+        self._err_sum = self._in_sum = 0.0
+        self._count = 0
+
+
+class PPOController:
+    """A trained SB3 PPO policy behind the :class:`~snnctl.controllers.base.Controller`
+    protocol: deterministic actions (the Gaussian's mean), no online learning."""
+
+    name = "ppo"
+
+    def __init__(self, model: PPO):
+        self.model = model
+        self.training_curve: List[Tuple[int, float, float]] = []
+        """``(num_timesteps, pos_error_mm, time_in_target)`` per training rollout, if known."""
+
+    @classmethod
+    def load(cls, path: Path) -> "PPOController":
+        """Load a model saved by :func:`train_ppo` (``run_dir/ppo_model.zip``) on the CPU."""
+        return cls(PPO.load(str(path), device="cpu"))
+
+    def reset(self, batch: int = 1, seed: Optional[int] = None) -> None:
+        pass
+
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        """Actions (B, 2) in [-1, 1] for observations (B, 4); deterministic."""
+        o = as_batch(obs).astype(np.float32)
+        with torch.no_grad():
+            t = torch.as_tensor(o)
+            action = self.model.policy._predict(t, deterministic=True)
+        return np.clip(action.numpy().astype(np.float64), -1.0, 1.0)
+
+    def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
+                terminated: np.ndarray) -> None:
+        pass
+
+    def state_dict(self) -> Dict[str, Any]:
+        return {"policy": {k: v.clone() for k, v in self.model.policy.state_dict().items()}}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.model.policy.load_state_dict(state["policy"])
+
+
+def make_model(plant: PlantParams, decision: dp.DecisionParams, config: PPOConfig,
+               tensorboard_log: Optional[Path] = None) -> PPO:
+    """An untrained SB3 PPO on :class:`PlateVecEnv` (wrapped in SB3's ``VecMonitor``)."""
+    venv = VecMonitor(PlateVecEnv(plant, decision, config.n_envs, config.train_episode_steps,
+                                  config.reward, config.error_penalty_per_m))
+    policy_kwargs = dict(
+        net_arch=dict(pi=list(config.net_arch_pi), vf=list(config.net_arch_vf)),
+        activation_fn=ACTIVATIONS[config.activation],
+        log_std_init=config.log_std_init,
+        features_extractor_class=ScaledObsExtractor,
+        features_extractor_kwargs=dict(pos_scale_m=config.obs_pos_scale_m,
+                                       vel_scale_m_s=config.obs_vel_scale_m_s),
+        share_features_extractor=True,
+    )
+    return PPO("MlpPolicy", venv, learning_rate=config.learning_rate, n_steps=config.n_steps,
+               batch_size=config.batch_size, n_epochs=config.n_epochs, gamma=config.gamma,
+               gae_lambda=config.gae_lambda, clip_range=config.clip_range,
+               ent_coef=config.ent_coef, vf_coef=config.vf_coef,
+               max_grad_norm=config.max_grad_norm, policy_kwargs=policy_kwargs,
+               tensorboard_log=None if tensorboard_log is None else str(tensorboard_log),
+               seed=config.seed, device="cpu", verbose=0)
+
+
+def train_ppo(plant: PlantParams, decision: dp.DecisionParams, config: PPOConfig,
+              run_dir: Path, progress_bar: bool = False) -> PPOController:
+    """Train SB3 PPO for ``config.total_timesteps`` env steps; save ``run_dir/ppo_model.zip``.
+
+    TensorBoard logs go to ``run_dir/tb``. Returns the trained controller; its
+    ``training_curve`` holds the per-rollout error / time-in-target of the training plates.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
+    try:
+        model = make_model(plant, decision, config, run_dir / TB_DIRNAME)
+        metrics = TrainingMetricsCallback()
+        model.learn(total_timesteps=config.total_timesteps, callback=CallbackList([metrics]),
+                    log_interval=config.log_interval, tb_log_name="ppo",
+                    progress_bar=progress_bar)
+        save_model(model, run_dir / MODEL_FILENAME)
+    finally:
+        torch.set_num_threads(threads)
+    controller = PPOController(model)
+    controller.training_curve = list(metrics.curve)
+    return controller
+
+
+def save_model(model: PPO, path: Path) -> Path:
+    """Save an SB3 model atomically (written to memory, then :func:`atomic_write_bytes`)."""
+    import io as _io
+
+    from snnctl.io import atomic_write_bytes
+
+    buf = _io.BytesIO()
+    model.save(buf)
+    return atomic_write_bytes(path, buf.getvalue())

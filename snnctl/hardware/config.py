@@ -1,0 +1,153 @@
+"""Configuration of the serial backend: the link (:class:`SerialConfig`) and the rig's
+calibration (:class:`RigCalibration`, one preset per rig in :data:`RIG_PRESETS`).
+
+Both are frozen dataclasses of simple field types so that a Hydra layer can map
+``serial.<field>=...`` onto them; nothing here knows about Hydra.
+
+Calibration model (per axis k in x, y)::
+
+    position_m[k] = touch_sign[k] * (raw[k] - touch_centre[k]) * touch_m_per_unit[k]
+    raw_tilt[k]   = tilt_sign[k] * tilt_rad[k] + tilt_trim_rad[k]       (then clipped)
+
+``raw`` are the integers of a POS line (micrometres for the emulator; a rig's firmware may
+send raw touch-controller counts). The tilt the host sends on the wire is always clipped to
+``[-limit, +limit]`` with ``limit = min(SerialConfig.max_tilt_rad, servo_limit_rad[k])``,
+after sign and trim, so no command outside the configured limits ever leaves the host.
+
+How to calibrate a rig (write the numbers into a new preset):
+
+1. ``touch_centre``: place the ball on the plate's mechanical centre; read the raw x, y.
+2. ``touch_m_per_unit``: roll the ball to two marks a known distance apart along each axis;
+   metres / difference of raw readings.
+3. ``touch_sign``: +1 if the raw value grows when the ball moves toward the plate's +x (+y),
+   else -1.
+4. ``tilt_sign``: send a small positive tilt on x; +1 if the ball accelerates toward +x.
+5. ``tilt_trim_rad``: the wire tilt at which a ball at rest on the centre does not roll.
+6. ``servo_limit_rad``: the largest tilt the mechanics allow without binding, per axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Dict, Tuple
+
+TIMINGS = ("lockstep", "streaming")
+
+Pair = Tuple[float, float]
+
+
+def _pair(name: str, value: Any) -> Pair:
+    try:
+        items = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r} must be a pair (x, y) of finite numbers") from None
+    if len(items) != 2 or not all(math.isfinite(v) for v in items):
+        raise ValueError(f"{name}={value!r} must be a pair (x, y) of finite numbers")
+    return items  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class RigCalibration:
+    """Touch-screen and servo calibration of one rig (see the module docstring)."""
+
+    name: str = "emulator"
+    """Preset name, written into run records."""
+    touch_m_per_unit: Pair = (1e-6, 1e-6)
+    """Metres per raw touch unit, x and y (the emulator sends micrometres: 1e-6)."""
+    touch_centre: Pair = (0.0, 0.0)
+    """Raw reading at the plate centre, x and y."""
+    touch_sign: Pair = (1.0, 1.0)
+    """+1 or -1: direction of the raw touch axes relative to the plate's axes."""
+    tilt_sign: Pair = (1.0, 1.0)
+    """+1 or -1: direction of the servo axes relative to the protocol's tilt convention."""
+    tilt_trim_rad: Pair = (0.0, 0.0)
+    """Wire tilt that levels the plate (added after the sign)."""
+    servo_limit_rad: Pair = (0.10, 0.10)
+    """Largest |tilt| the mechanics allow, per axis."""
+
+    def __post_init__(self) -> None:
+        for f in ("touch_m_per_unit", "touch_centre", "touch_sign", "tilt_sign",
+                  "tilt_trim_rad", "servo_limit_rad"):
+            object.__setattr__(self, f, _pair(f, getattr(self, f)))
+        if not all(v > 0 for v in self.touch_m_per_unit):
+            raise ValueError(f"touch_m_per_unit={self.touch_m_per_unit!r} must be > 0")
+        if not all(v > 0 for v in self.servo_limit_rad):
+            raise ValueError(f"servo_limit_rad={self.servo_limit_rad!r} must be > 0")
+        for f in ("touch_sign", "tilt_sign"):
+            if not all(v in (-1.0, 1.0) for v in getattr(self, f)):
+                raise ValueError(f"{f}={getattr(self, f)!r}: each entry must be +1 or -1")
+        if not all(abs(t) < lim for t, lim in zip(self.tilt_trim_rad, self.servo_limit_rad)):
+            raise ValueError(f"tilt_trim_rad={self.tilt_trim_rad!r} must be within "
+                             f"servo_limit_rad={self.servo_limit_rad!r}")
+
+
+RIG_PRESETS: Dict[str, RigCalibration] = {
+    "emulator": RigCalibration(),
+    # A template for a rig like the paper's (a 7-inch capacitive touch screen reporting pixels,
+    # 800 x 480, y axis pointing down, two hobby servos). The numbers are examples of the
+    # order of magnitude, not a measurement: calibrate your rig (module docstring) and add it.
+    "touch7_example": RigCalibration(
+        name="touch7_example", touch_m_per_unit=(0.000193, 0.000193),
+        touch_centre=(400.0, 240.0), touch_sign=(1.0, -1.0), tilt_sign=(1.0, 1.0),
+        tilt_trim_rad=(0.0, 0.0), servo_limit_rad=(0.08, 0.08)),
+}
+"""Calibration presets by rig name (``SerialConfig.rig``)."""
+
+
+@dataclass(frozen=True)
+class SerialConfig:
+    """How the host talks to a plate over a serial link (``shared/spec/protocol.md``)."""
+
+    url: str = "loop://"
+    """Port URL for ``serial.serial_for_url``: ``/dev/ttyUSB0``, ``/dev/pts/N``,
+    ``socket://host:port``, ``loop://``."""
+    baudrate: int = 115200
+    """Link speed (8N1)."""
+    timing: str = "lockstep"
+    """"lockstep": one POS per CMD; "streaming": the plate streams POS at its own rate."""
+    read_timeout_s: float = 0.1
+    """Longest wait for the POS answering a CMD before the one resend (and then the error)."""
+    touch_lost_s: float = 0.5
+    """touch = 0 for longer than this (plate clock) ends the episode as a failure."""
+    reset_wait_s: float = 5.0
+    """At reset, how long to wait (plate clock) for a ball on the screen before an error."""
+    handshake: bool = True
+    """Send HELLO when the port opens and require a protocol v1 answer."""
+    hello_timeout_s: float = 1.0
+    """Longest wait for the HELLO answer (one resend, like CMD)."""
+    max_tilt_rad: float = 0.10
+    """Host tilt limit per axis; the wire tilt never exceeds min(this, rig servo limit)."""
+    rig: str = "emulator"
+    """Calibration preset, a key of :data:`RIG_PRESETS`."""
+    max_episode_steps: int = 5000
+    """Episode length in control periods (truncation)."""
+    record_path: str = ""
+    """Where the step record is saved (JSON) on a fatal link error and on close; "" = never."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.url, str) or not self.url:
+            raise ValueError(f"url={self.url!r} must be a non-empty port URL")
+        if self.timing not in TIMINGS:
+            raise ValueError(f"timing={self.timing!r} is unknown; allowed: {TIMINGS}")
+        if not isinstance(self.baudrate, int) or self.baudrate <= 0:
+            raise ValueError(f"baudrate={self.baudrate!r} must be a positive integer")
+        for f in ("read_timeout_s", "touch_lost_s", "reset_wait_s", "hello_timeout_s",
+                  "max_tilt_rad"):
+            v = getattr(self, f)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{f}={v!r} must be a finite number > 0")
+        if not isinstance(self.max_episode_steps, int) or self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps={self.max_episode_steps!r} must be an "
+                             "integer >= 1")
+        if self.rig not in RIG_PRESETS:
+            raise ValueError(f"rig={self.rig!r} is unknown; allowed: {sorted(RIG_PRESETS)}")
+
+    @property
+    def calibration(self) -> RigCalibration:
+        """The rig preset named by :attr:`rig`."""
+        return RIG_PRESETS[self.rig]
+
+    def replace(self, **changes: Any) -> "SerialConfig":
+        return dataclasses.replace(self, **changes)
