@@ -119,9 +119,15 @@ def observer_update(state: ObserverState, pos_meas_m: np.ndarray, cmd_rad: np.nd
     T = params.control_period_s
     if params.observer == "kalman":
         m = kalman_model(params)
-        pred = est @ m.A.T + applied[..., None] * m.B
-        innov = z - pred[..., 0]
-        new = pred + innov[..., None] * m.K
+        A, B, K = m.A, m.B, m.K
+        p, v, a = est[..., 0], est[..., 1], est[..., 2]
+        # Predict with the (upper-triangular) model, then correct with the measurement.
+        p_pred = p + A[0, 1] * v + A[0, 2] * a
+        v_pred = v + A[1, 2] * a
+        a_pred = A[2, 2] * a + B[2] * applied
+        innov = z - p_pred
+        new = np.stack([p_pred + K[0] * innov, v_pred + K[1] * innov, a_pred + K[2] * innov],
+                       axis=-1)
     else:
         alpha = 1.0 - math.exp(-T / params.lowpass_tau_s)
         v_fd = (z - est[..., 0]) / T

@@ -145,8 +145,12 @@ class NoiseStreams:
         for plate in np.flatnonzero(need):
             self._refill(int(plate))
         idx = np.minimum(self._index, self.block - 1)
-        kick = self._kick[self._rows, idx]
-        meas = self._meas[self._rows, idx]
+        if idx.size and np.all(idx == idx[0]):  # plates in step: a cheap strided copy
+            kick = self._kick[:, int(idx[0])].copy()
+            meas = self._meas[:, int(idx[0])].copy()
+        else:
+            kick = self._kick[self._rows, idx]
+            meas = self._meas[self._rows, idx]
         if active is None:
             self._index = self._index + 1
         else:
@@ -247,35 +251,42 @@ def plant_step(state: PlantState, cmd_rad: np.ndarray, params: PlantParams,
     rolling = params.rolling_resistance * g * dt
     hw = params.half_width_m
     t0 = state.t_s
+    # Drive term per sub-step: accel_gain * g * (sin(alpha) or alpha). While the plate angle
+    # is constant over the period (servo settled, no vibration) it is computed once.
+    drive_gain = accel_gain * g
+    shape = np.sin if params.nonlinear else (lambda a: a)
+    alpha_const = not servo_moving and params.vibration_amp_rad <= 0
+    if alpha_const:
+        drive = shape(tilt + offset if has_offset else tilt) * drive_gain
+    centripetal = params.nonlinear and servo_moving
     for k in range(params.substeps):
-        t = t0 + (k + 1) * dt
         if servo_moving:
             step = np.minimum(np.maximum((goal - tilt) * lag, -max_step), max_step)
             tilt = tilt + step
-        alpha = tilt
-        if has_offset:
-            alpha = alpha + offset
-        if params.vibration_amp_rad > 0:
-            alpha = alpha + params.vibration_amp_rad * np.sin(vib_w * t[:, None]
-                                                              + state.vib_phase_rad)
-        if params.nonlinear:
-            accel = g * np.sin(alpha)
-            if servo_moving:
-                accel = accel + pos * (step * step) / (dt * dt)
-        else:
-            accel = g * alpha
-        vel = vel * viscous + accel * accel_gain
+        if not alpha_const:
+            alpha = tilt + offset if has_offset else tilt
+            if params.vibration_amp_rad > 0:
+                t = t0 + (k + 1) * dt
+                alpha = alpha + params.vibration_amp_rad * np.sin(vib_w * t[:, None]
+                                                                  + state.vib_phase_rad)
+            drive = shape(alpha) * drive_gain
+        vel = vel * viscous + drive
+        if centripetal:  # (1+kappa) a += x * alpha_dot^2
+            vel = vel + pos * (step * step) * (accel_gain / (dt * dt))
+        # Rolling resistance removes up to mu_r*g*dt of speed and never reverses the ball:
+        # v - clip(v, -r, r) = sign(v) * max(|v| - r, 0).
         if fmap is not None:
             fr = fmap(pos) * (g * dt)
-            vel = np.copysign(np.maximum(np.abs(vel) - fr, 0.0), vel)
+            vel = vel - np.minimum(np.maximum(vel, -fr), fr)
         elif rolling > 0:
-            vel = np.copysign(np.maximum(np.abs(vel) - rolling, 0.0), vel)
+            vel = vel - np.minimum(np.maximum(vel, -rolling), rolling)
         pos = pos + vel * dt
         if params.walls:
             over = np.abs(pos) > hw
             if over.any():
                 pos = np.where(over, np.copysign(2 * hw - np.abs(pos), pos), pos)
                 vel = np.where(over, -params.wall_restitution * vel, vel)
+    t = t0 + params.control_period_s
     failed = state.failed.copy()
     if not params.walls:
         failed |= np.any(np.abs(pos) > hw, axis=1)

@@ -1,0 +1,295 @@
+"""``snnctl``: the Hydra command line over ``conf/``. The only module that touches Hydra.
+
+Typed configs: the schema of every config node is generated from the library's own frozen
+dataclasses (``PlantParams``, ``DecisionParams``, ``MetricsParams``, the controllers' configs,
+``SerialConfig``, ``PPOConfig``) and registered in Hydra's ConfigStore, so a wrong type or an
+unknown key fails at start-up with Hydra's message, and there is one list of fields (the
+dataclass). Value checks (ranges, choices) are the dataclasses' own and raise ``ValueError``
+naming the field. The library receives typed objects (:class:`snnctl.runner.RunSpec`).
+
+    snnctl                                  # mode=sim: the BDM-SNN learns online, 5000 steps
+    snnctl mode=ppo                         # train PPO, then evaluate it on the same plate
+    snnctl mode=serial serial.url=/dev/ttyUSB0 checkpoint=runs/.../  # a real plate
+    snnctl -m seed=0,1,2,3 mode=sim,ppo     # a sweep (hydra/launcher=joblib: in parallel)
+    snnctl resume=runs/2026-12-14/...       # continue an interrupted run
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import sys
+import typing
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Tuple
+
+CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
+"""The Hydra config directory (``conf/`` at the project root)."""
+
+# group -> (module, class, fields left out of the CLI because the runner derives them)
+NODES: Dict[str, Tuple[str, str, Tuple[str, ...]]] = {
+    "plant": ("snnctl.envs.params", "PlantParams", ()),
+    "task": ("snnctl.envs.decision", "DecisionParams", ()),
+    "eval": ("snnctl.evaluation.metrics", "MetricsParams", ("fs_hz", "target_half_width_m")),
+    "serial": ("snnctl.hardware.config", "SerialConfig", ()),
+    "ppo": ("baselines.ppo", "PPOConfig", ()),
+}
+"""Config nodes whose schema is a library dataclass."""
+
+CONTROLLERS: Dict[str, Optional[Tuple[str, str]]] = {
+    "bdm_snn": ("snnctl.snn.config", "BDMSNNConfig"),
+    "pd": ("baselines.classical", "PDConfig"),
+    "lqr": ("baselines.classical", "LQRConfig"),
+    "ppo": None,
+    "region_policy": None,
+}
+"""``controller=<name>`` options and the dataclass holding each one's fields."""
+
+
+@dataclasses.dataclass
+class ModeSchema:
+    name: str = "sim"
+
+
+@dataclasses.dataclass
+class RunSchema:
+    """Top-level keys (see ``conf/config.yaml`` for their documentation)."""
+
+    seed: int = 0
+    steps: int = 5000
+    checkpoint: Optional[str] = None
+    resume: Optional[str] = None
+    ppo_cache_dir: Optional[str] = None
+    checkpoint_every: int = 1000
+    tb_every: int = 500
+    tb_scalar_every: int = 10
+    log_every: int = 500
+    progress: str = "auto"
+    plots: bool = True
+    mode: ModeSchema = dataclasses.field(default_factory=ModeSchema)
+    plant: Any = None
+    task: Any = None
+    controller: Any = None
+    eval: Any = None
+    serial: Any = None
+    ppo: Any = None
+
+
+def _load(module: str, name: str):
+    return getattr(importlib.import_module(module), name)
+
+
+def _cli_type(tp: Any) -> Any:
+    """The dataclass field type as OmegaConf accepts it (Literal and the like become Any)."""
+    origin = typing.get_origin(tp)
+    if tp in (int, float, bool, str) or tp is type(None):
+        return tp
+    if origin is typing.Union:
+        args = [_cli_type(a) for a in typing.get_args(tp)]
+        return Optional[args[0]] if len(args) == 2 and type(None) in args else Any
+    if origin in (tuple, list, typing.Tuple, typing.List):
+        args = typing.get_args(tp)
+        if origin in (tuple, typing.Tuple) and args and args[-1] is not Ellipsis:
+            inner = [_cli_type(a) for a in args]
+            if all(a in (int, float, bool, str) for a in inner):
+                return Tuple[tuple(inner)]
+            return List[Any]
+        inner = _cli_type(args[0]) if args else Any
+        return List[inner] if inner in (int, float, bool, str) else List[Any]
+    return Any
+
+
+def schema_of(cls: type, name: str, exclude: Tuple[str, ...] = (),
+              extra: Tuple[Tuple[str, Any, Any], ...] = ()) -> type:
+    """A mutable dataclass with ``cls``'s fields, types and defaults, for the ConfigStore."""
+    hints = typing.get_type_hints(cls)
+    fields = []
+    for f in dataclasses.fields(cls):
+        if f.name in exclude or not f.init:
+            continue
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            default = f.default_factory()  # type: ignore[misc]
+        else:
+            default = dataclasses.MISSING
+        tp = _cli_type(hints[f.name])
+        if isinstance(default, (list, dict)):
+            fields.append((f.name, tp, dataclasses.field(default_factory=lambda d=default: d)))
+        else:
+            fields.append((f.name, tp, dataclasses.field(default=default)))
+    for fname, tp, default in extra:
+        fields.insert(0, (fname, tp, dataclasses.field(default=default)))
+    return dataclasses.make_dataclass(name, fields)
+
+
+def register_schemas() -> None:
+    """Register the generated schemas in Hydra's ConfigStore."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="run_schema", node=RunSchema)
+    for group, (module, cls_name, exclude) in NODES.items():
+        try:
+            cls = _load(module, cls_name)
+        except (ImportError, AttributeError):
+            continue
+        cs.store(group=group, name=f"{group}_schema",
+                 node=schema_of(cls, f"{cls_name}Schema", exclude))
+    for ctrl, where in CONTROLLERS.items():
+        extra = (("name", str, ctrl),)
+        if where is None:
+            node = dataclasses.make_dataclass(f"{ctrl}_schema",
+                                              [("name", str, dataclasses.field(default=ctrl))])
+        else:
+            try:
+                cls = _load(*where)
+            except (ImportError, AttributeError):
+                continue
+            node = schema_of(cls, f"{where[1]}Schema", extra=extra)
+        cs.store(group="controller", name=f"{ctrl}_schema", node=node)
+
+
+def _container(node: Any) -> Dict[str, Any]:
+    from omegaconf import OmegaConf
+
+    return OmegaConf.to_container(node, resolve=True) if node is not None else {}
+
+
+def _typed(group: str, cls: type, values: Dict[str, Any]) -> Any:
+    """``cls(**values)`` with lists turned into tuples; errors name the config path."""
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for k, v in values.items():
+        if isinstance(v, list) and typing.get_origin(_cli_type(hints.get(k, Any))) in (
+                tuple, typing.Tuple):
+            v = tuple(v)
+        elif isinstance(v, list) and k in hints and "Tuple" in str(hints[k]):
+            v = tuple(v)
+        kwargs[k] = v
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        raise ValueError(f"{group}: {exc}") from None
+    except TypeError as exc:
+        raise ValueError(f"{group}: {exc}") from None
+
+
+def build_spec(cfg: Any, config_text: str = "") -> "Any":
+    """The typed :class:`~snnctl.runner.RunSpec` of a composed Hydra config."""
+    from .envs.decision import DecisionParams
+    from .envs.params import PlantParams
+    from .evaluation.metrics import MetricsParams
+    from .runner import RunSpec
+
+    plant = _typed("plant", PlantParams, _container(cfg.plant))
+    task = _typed("task", DecisionParams, _container(cfg.task))
+    eval_values = _container(cfg.eval)
+    metrics = _typed("eval", MetricsParams, {**eval_values,
+                                             "fs_hz": 1.0 / plant.control_period_s,
+                                             "target_half_width_m": task.d_target_m})
+    ctrl_values = _container(cfg.controller)
+    name = ctrl_values.pop("name", None)
+    if name not in CONTROLLERS:
+        raise ValueError(f"controller={name!r} is unknown; allowed: {sorted(CONTROLLERS)}")
+    where = CONTROLLERS[name]
+    ctrl_cfg = _typed(f"controller ({name})", _load(*where), ctrl_values) if where else None
+    serial = None
+    if cfg.mode.name == "serial":
+        module, cls_name, _ = NODES["serial"]
+        serial = _typed("serial", _load(module, cls_name), _container(cfg.serial))
+    ppo = None
+    if cfg.mode.name == "ppo" or name == "ppo":
+        module, cls_name, _ = NODES["ppo"]
+        ppo = _typed("ppo", _load(module, cls_name), _container(cfg.ppo))
+    try:
+        return RunSpec(mode=cfg.mode.name, seed=cfg.seed, steps=cfg.steps, plant=plant,
+                       task=task, controller=name, controller_config=ctrl_cfg,
+                       metrics=metrics, serial=serial, ppo=ppo, checkpoint=cfg.checkpoint,
+                       ppo_cache_dir=cfg.ppo_cache_dir,
+                       checkpoint_every=cfg.checkpoint_every, tb_every=cfg.tb_every,
+                       tb_scalar_every=cfg.tb_scalar_every, log_every=cfg.log_every,
+                       progress=cfg.progress, plots=cfg.plots, config_text=config_text)
+    except ValueError as exc:
+        raise ValueError(f"run: {exc}") from None
+
+
+def _task(cfg: Any) -> int:
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    from . import runner
+
+    run_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        if cfg.resume:
+            metrics = runner.resume(cfg.resume)
+            run_dir = runner.checkpoint_path(cfg.resume).parent
+        else:
+            spec = build_spec(cfg, OmegaConf.to_yaml(cfg))
+            metrics = runner.run(spec, run_dir)
+    except runner.RunInterrupted as exc:
+        print(f"snnctl: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except ValueError as exc:
+        print(f"snnctl: error: {exc}", file=sys.stderr)
+        return 2
+    summary = {k: metrics.get(k) for k in ("time_in_target_frac", "time_to_target_s",
+                                           "std_error_x_m", "std_error_y_m",
+                                           "decision_us_p50")}
+    print(f"snnctl: {metrics.get('mode')}:{metrics.get('controller')} seed "
+          f"{metrics.get('seed')} done in {run_dir}: "
+          + ", ".join(f"{k}={_fmt(v)}" for k, v in summary.items()))
+    return 0
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def main() -> None:
+    """Console entry point ``snnctl``."""
+    import hydra
+
+    register_schemas()
+    exit_codes: List[int] = []
+
+    @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
+    def _app(cfg) -> int:
+        code = _task(cfg)
+        exit_codes.append(code)
+        return code
+
+    _app()
+    bad = [c for c in exit_codes if c]
+    if bad:
+        sys.exit(bad[0])
+
+
+if __name__ == "__main__":
+    main()
+
+
+try:  # Hydra callbacks are only needed (and importable) inside a Hydra run.
+    from hydra.experimental.callback import Callback as _HydraCallback
+except ImportError:  # pragma: no cover
+    _HydraCallback = object  # type: ignore[misc,assignment]
+
+
+class CompareOnMultirunEnd(_HydraCallback):  # type: ignore[misc]
+    """Hydra callback: when a sweep ends, write the comparison report into ``<sweep>/<out>``.
+
+    Used by ``+experiment=paper_comparison``; any sweep can add it with
+    ``+hydra.callbacks.compare._target_=snnctl.cli.CompareOnMultirunEnd``.
+    """
+
+    def __init__(self, out: str = "report", group_by: Optional[List[str]] = None):
+        self.out = out
+        self.group_by = list(group_by or [])
+
+    def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
+        from .evaluation.compare import compare
+
+        sweep_dir = Path(config.hydra.sweep.dir)
+        compare([sweep_dir], sweep_dir / self.out, group_by=self.group_by)
+        print(f"snnctl: comparison report written to {sweep_dir / self.out}")

@@ -1,0 +1,529 @@
+"""The experiment runner: one controller on one plate for N steps, writing a run folder.
+
+Library code: it takes a typed :class:`RunSpec` (the CLI builds it from Hydra's config) and
+a run folder, and writes there
+
+* ``trajectory.csv`` — one row per control step (:mod:`snnctl.evaluation.runfiles`),
+* ``metrics.json`` — every metric of ``shared/spec/metrics.md`` with its parameters,
+* ``checkpoint.pt`` — controller, plant, RNG state and the trajectory so far, atomically,
+  every ``checkpoint_every`` steps and at the end,
+* ``tb/`` — TensorBoard events, ``plots/`` — PNG figures.
+
+Ctrl-C or SIGTERM: the step in progress completes, then the checkpoint, the trajectory so
+far and ``metrics.json`` with ``completed: false`` are written and :class:`RunInterrupted`
+is raised. :func:`resume` continues from the checkpoint; the resumed trajectory and weights
+equal an uninterrupted run's bit for bit.
+
+When the ball leaves the plate (simulation) the episode ends as a failure: the plate is reset
+to a new start, the learner keeps its weights, and the run goes on (``episode`` column,
+``failures`` metric).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import signal
+import sys
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterator, List, Optional
+
+import numpy as np
+
+from .controllers.base import Controller
+from .envs import decision as dp
+from .envs.ball_on_plate import BallOnPlateEnv
+from .envs.params import PlantParams
+from .evaluation.metrics import MetricsParams, compute_metrics
+from .evaluation.runfiles import (METRICS_FILE, TRAJECTORY_FILE, write_metrics_json,
+                                  write_trajectory_csv)
+from .io import atomic_torch_save, atomic_write_text
+
+log = logging.getLogger("snnctl")
+
+CHECKPOINT_FILE = "checkpoint.pt"
+"""Name of the run's checkpoint in its folder."""
+CHECKPOINT_VERSION = 1
+"""Format version of ``checkpoint.pt``."""
+MODES = ("sim", "ppo", "serial")
+"""What a run can be: the SNN (or any controller) on the simulator, PPO train+evaluate, or a
+controller on a plate over a serial port."""
+PROGRESS = ("auto", "bar", "log", "none")
+"""Progress display: a bar on a terminal (auto), always a bar, periodic log lines, nothing."""
+EXIT_SIGINT = 130
+"""Exit status of a run interrupted by Ctrl-C (128 + SIGINT)."""
+EXIT_SIGTERM = 143
+"""Exit status of a run interrupted by SIGTERM (128 + SIGTERM)."""
+
+
+class RunInterrupted(RuntimeError):
+    """The run stopped early on a signal; its checkpoint and partial outputs are on disk."""
+
+    def __init__(self, run_dir: Path, step: int, signum: int):
+        self.run_dir, self.step, self.signum = run_dir, step, signum
+        name = signal.Signals(signum).name
+        super().__init__(f"{name}: run stopped at step {step}; outputs saved in {run_dir}. "
+                         f"Resume with: snnctl resume={run_dir}")
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_SIGTERM if self.signum == signal.SIGTERM else EXIT_SIGINT
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything a run needs, as typed objects (no Hydra)."""
+
+    mode: str = "sim"
+    seed: int = 0
+    steps: int = 5000
+    plant: PlantParams = field(default_factory=PlantParams)
+    task: dp.DecisionParams = field(default_factory=dp.DecisionParams)
+    controller: str = "bdm_snn"
+    controller_config: Any = None
+    """The controller's own config dataclass (None for controllers without one)."""
+    metrics: MetricsParams = field(default_factory=MetricsParams)
+    serial: Any = None
+    """:class:`snnctl.hardware.config.SerialConfig` for ``mode="serial"``."""
+    ppo: Any = None
+    """:class:`baselines.ppo.PPOConfig` for ``mode="ppo"`` / ``controller="ppo"``."""
+    checkpoint: Optional[str] = None
+    """Start the controller from this checkpoint (a run folder or a ``checkpoint.pt``)."""
+    ppo_cache_dir: Optional[str] = None
+    """Where trained PPO models are kept by a hash of (plant, task, ppo config), so that a
+    sweep over evaluation seeds trains PPO once (None: train in every run)."""
+    checkpoint_every: int = 1000
+    """Steps between periodic checkpoints (0: only at the end and on interrupt)."""
+    tb_every: int = 500
+    """Steps between TensorBoard weight histograms and spike rasters (0: never)."""
+    tb_scalar_every: int = 10
+    """Steps between TensorBoard scalars (0: never)."""
+    log_every: int = 500
+    """Steps between plain progress log lines when no progress bar is shown."""
+    progress: str = "auto"
+    plots: bool = True
+    """Write ``plots/`` at the end."""
+    config_text: str = ""
+    """The resolved config as YAML, recorded in TensorBoard and the checkpoint."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r} is unknown; allowed: {MODES}")
+        if self.progress not in PROGRESS:
+            raise ValueError(f"progress={self.progress!r} is unknown; allowed: {PROGRESS}")
+        for name in ("steps",):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{name}={v!r} must be an integer >= 1")
+        for name in ("checkpoint_every", "tb_every", "tb_scalar_every", "log_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"{name}={v!r} must be an integer >= 0")
+        eval_steps = int(math.ceil(self.steps * self.metrics.eval_window_frac))
+        if eval_steps < self.metrics.nperseg:
+            raise ValueError(
+                f"steps={self.steps} gives an evaluation window of {eval_steps} steps "
+                f"(eval.eval_window_frac={self.metrics.eval_window_frac}), shorter than the "
+                f"Welch segment eval.nperseg={self.metrics.nperseg}; raise steps or lower "
+                f"eval.nperseg")
+
+
+# ----------------------------------------------------------------------------------------
+# controllers and envs
+ControllerFactory = Callable[[RunSpec, Optional[Path]], Controller]
+_CONTROLLERS: Dict[str, ControllerFactory] = {}
+
+
+def register_controller(name: str, factory: ControllerFactory) -> None:
+    """Make ``controller=<name>`` available; ``factory(spec, run_dir)`` builds it."""
+    _CONTROLLERS[name] = factory
+
+
+def controller_names() -> List[str]:
+    _register_builtin()
+    return sorted(_CONTROLLERS)
+
+
+def make_controller(spec: RunSpec, run_dir: Optional[Path] = None) -> Controller:
+    """Build the controller ``spec.controller`` (fresh weights; see ``spec.checkpoint``)."""
+    _register_builtin()
+    if spec.controller not in _CONTROLLERS:
+        raise ValueError(f"controller={spec.controller!r} is unknown; allowed: "
+                         f"{sorted(_CONTROLLERS)}")
+    ctrl = _CONTROLLERS[spec.controller](spec, run_dir)
+    if spec.checkpoint:
+        state = load_checkpoint(spec.checkpoint)
+        if spec.controller == "ppo":
+            return ctrl  # the factory loaded the model itself
+        if state.get("controller_name") != spec.controller:
+            raise ValueError(f"checkpoint={spec.checkpoint!r} holds controller "
+                             f"{state.get('controller_name')!r}, not {spec.controller!r}")
+        ctrl.load_state_dict(state["controller"])
+    return ctrl
+
+
+def _register_builtin() -> None:
+    if _CONTROLLERS:
+        return
+    from .controllers.base import RegionPolicyController
+
+    register_controller("region_policy",
+                        lambda spec, run_dir: RegionPolicyController(spec.plant, spec.task))
+
+    def snn(spec: RunSpec, run_dir):
+        from .controllers.snn import BDMSNNController
+        return BDMSNNController(spec.plant, spec.task, spec.controller_config, seed=spec.seed)
+
+    def pd(spec: RunSpec, run_dir):
+        from baselines.classical import PDController
+        return PDController(spec.plant, spec.task, spec.controller_config)
+
+    def lqr(spec: RunSpec, run_dir):
+        from baselines.classical import LQRController
+        return LQRController(spec.plant, spec.task, spec.controller_config)
+
+    def ppo(spec: RunSpec, run_dir):
+        from baselines.ppo import PPOController
+        if spec.checkpoint:
+            return PPOController.load(_ppo_model_path(spec.checkpoint))
+        return _trained_ppo(spec, run_dir)
+
+    register_controller("bdm_snn", snn)
+    register_controller("pd", pd)
+    register_controller("lqr", lqr)
+    register_controller("ppo", ppo)
+
+
+PPO_MODEL_FILE = "ppo_model.zip"
+"""Name of the trained PPO model in a run folder."""
+
+
+def _trained_ppo(spec: RunSpec, run_dir: Optional[Path]):
+    """Train PPO on the run's plant (or take the cached model of the same settings)."""
+    import hashlib
+    import shutil
+
+    from baselines.ppo import PPOController, train_ppo
+
+    if run_dir is None:
+        raise ValueError("training PPO needs a run folder")
+    cache = None
+    if spec.ppo_cache_dir:
+        key = hashlib.sha256(repr((spec.plant, spec.task, spec.ppo)).encode()).hexdigest()[:16]
+        cache = Path(spec.ppo_cache_dir) / f"ppo_{key}.zip"
+        if cache.is_file():
+            shutil.copyfile(cache, run_dir / PPO_MODEL_FILE)
+            log.info("PPO: reusing the trained model %s", cache)
+            return PPOController.load(run_dir / PPO_MODEL_FILE)
+    ctrl = train_ppo(spec.plant, spec.task, spec.ppo, run_dir,
+                     progress_bar=_want_bar(spec.progress))
+    if cache is not None:
+        from .io import atomic_write_bytes
+        atomic_write_bytes(cache, (run_dir / PPO_MODEL_FILE).read_bytes())
+    return ctrl
+
+
+def _ppo_model_path(path: str) -> Path:
+    p = Path(path)
+    return p / PPO_MODEL_FILE if p.is_dir() else p
+
+
+def make_env(spec: RunSpec):
+    """The env of the run: the simulated plate, or the plate behind ``spec.serial``."""
+    if spec.mode == "serial":
+        from .hardware.serial_env import SerialPlateEnv
+        return SerialPlateEnv(spec.serial, params=spec.plant, decision=spec.task)
+    return BallOnPlateEnv(params=spec.plant, decision=spec.task)
+
+
+# ----------------------------------------------------------------------------------------
+# checkpoints
+def checkpoint_path(path: str | Path) -> Path:
+    p = Path(path)
+    return p / CHECKPOINT_FILE if p.is_dir() else p
+
+
+def load_checkpoint(path: str | Path) -> Dict[str, Any]:
+    """Load a run checkpoint (a run folder or a ``checkpoint.pt``)."""
+    import torch
+
+    p = checkpoint_path(path)
+    if not p.is_file():
+        raise ValueError(f"checkpoint {str(path)!r}: no {CHECKPOINT_FILE} found at {p}")
+    state = torch.load(p, map_location="cpu", weights_only=False)
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"checkpoint {p}: format version {state.get('version')!r}, expected "
+                         f"{CHECKPOINT_VERSION}")
+    return state
+
+
+# ----------------------------------------------------------------------------------------
+# the loop
+@dataclass
+class _Recorder:
+    """Trajectory columns, appended step by step (lists of python scalars)."""
+
+    columns: Dict[str, list] = field(default_factory=dict)
+
+    def add(self, row: Dict[str, Any]) -> None:
+        if not self.columns:
+            self.columns = {k: [] for k in row}
+        for k, v in row.items():
+            self.columns[k].append(v)
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in self.columns.items()}
+
+    def __len__(self) -> int:
+        return len(self.columns.get("step", ()))
+
+
+class _Signals:
+    """Turns SIGINT/SIGTERM into a flag checked between steps."""
+
+    def __init__(self) -> None:
+        self.signum: Optional[int] = None
+
+    def _handler(self, signum, frame) -> None:
+        if self.signum is not None:  # a second signal: stop now
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    @contextmanager
+    def installed(self) -> Iterator["_Signals"]:
+        old = {}
+        for s in (signal.SIGINT, signal.SIGTERM):
+            try:
+                old[s] = signal.signal(s, self._handler)
+            except ValueError:  # not the main thread: leave the handlers alone
+                pass
+        try:
+            yield self
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+
+def _want_bar(progress: str) -> bool:
+    return progress == "bar" or (progress == "auto" and sys.stderr.isatty())
+
+
+def run(spec: RunSpec, run_dir: Path) -> Dict[str, Any]:
+    """Run ``spec`` into the (new) folder ``run_dir``; returns the metrics.
+
+    Raises ``ValueError`` if ``run_dir`` already holds another run's outputs, and
+    :class:`RunInterrupted` after saving everything when a signal stopped the run.
+    """
+    run_dir = Path(run_dir)
+    for name in (METRICS_FILE, CHECKPOINT_FILE, TRAJECTORY_FILE):
+        if (run_dir / name).exists():
+            raise ValueError(f"run folder {run_dir} already holds a run ({name}); a run never "
+                             f"overwrites another's folder: choose a new hydra.run.dir, or "
+                             f"resume={run_dir}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ctrl = make_controller(spec, run_dir)
+    env = make_env(spec)
+    try:
+        obs, _ = env.reset(seed=spec.seed)
+        ctrl.reset(batch=1, seed=spec.seed)
+        loop = _Loop(spec, run_dir, env, ctrl, obs=obs, start_step=0, episode=0,
+                     recorder=_Recorder())
+        return loop.run()
+    finally:
+        env.close()
+
+
+def resume(path: str | Path, spec_override: Optional[RunSpec] = None) -> Dict[str, Any]:
+    """Continue the interrupted run whose folder (or checkpoint) is ``path``, in its folder."""
+    state = load_checkpoint(path)
+    run_dir = checkpoint_path(path).parent
+    spec: RunSpec = spec_override or state["spec"]
+    if state.get("completed"):
+        raise ValueError(f"resume={str(path)!r}: that run completed all {spec.steps} steps; "
+                         f"nothing to resume")
+    # The controller's own state comes from the checkpoint (PPO's model from its folder).
+    restart = str(run_dir) if spec.controller == "ppo" else None
+    ctrl = make_controller(dataclasses.replace(spec, checkpoint=restart), run_dir)
+    ctrl.load_state_dict(state["controller"])
+    env = make_env(spec)
+    try:
+        env.reset(seed=spec.seed)
+        _restore_env(env, state["env"])
+        recorder = _Recorder(columns={k: list(v) for k, v in state["trajectory"].items()})
+        loop = _Loop(spec, run_dir, env, ctrl, obs=state["obs"], start_step=state["step"],
+                     episode=state["episode"], recorder=recorder)
+        return loop.run()
+    finally:
+        env.close()
+
+
+def _env_state(env) -> Any:
+    inner = env.unwrapped
+    if hasattr(inner, "get_state"):
+        return inner.get_state()
+    return {"batch": inner.batch}
+
+
+def _restore_env(env, state: Any) -> None:
+    inner = env.unwrapped
+    if hasattr(inner, "set_state"):
+        inner.set_state(state)
+    else:
+        inner.batch = state["batch"]
+
+
+class _Loop:
+    def __init__(self, spec: RunSpec, run_dir: Path, env, ctrl: Controller, *, obs, start_step,
+                 episode, recorder: _Recorder):
+        self.spec, self.run_dir, self.env, self.ctrl = spec, run_dir, env, ctrl
+        self.obs = np.asarray(obs)
+        self.step = int(start_step)
+        self.episode = int(episode)
+        self.rec = recorder
+        self.target = np.asarray(spec.plant.target_m, dtype=np.float64)
+
+    # ---------------------------------------------------------------------------------
+    def run(self) -> Dict[str, Any]:
+        from .tblog import RunLogger
+
+        spec = self.spec
+        signals = _Signals()
+        tb = RunLogger(self.run_dir / "tb", spec, purge_step=self.step)
+        bar = _Progress(spec, self.step)
+        try:
+            with signals.installed():
+                while self.step < spec.steps:
+                    row = self._one_step()
+                    self.rec.add(row)
+                    self.step += 1
+                    tb.log_step(self.step, row, self.ctrl)
+                    bar.update(self.step, row)
+                    if spec.checkpoint_every and self.step % spec.checkpoint_every == 0 \
+                            and self.step < spec.steps:
+                        self._save_checkpoint(completed=False)
+                    if signals.signum is not None:
+                        break
+            completed = self.step >= spec.steps
+            self._save_checkpoint(completed=completed)
+            metrics = self._write_outputs(completed, tb)
+        finally:
+            bar.close()
+            tb.close()
+        if signals.signum is not None and not completed:
+            raise RunInterrupted(self.run_dir, self.step, signals.signum)
+        return metrics
+
+    def _one_step(self) -> Dict[str, Any]:
+        env, ctrl, obs = self.env, self.ctrl, self.obs
+        state = dp.discretise(obs[:2] - self.target, obs[2:], self.spec.task)
+        t0 = time.perf_counter()
+        action = np.asarray(ctrl.predict(obs[None]), dtype=np.float64)[0]
+        t1 = time.perf_counter()
+        obs2, _, terminated, truncated, info = env.step(action.astype(np.float32))
+        t2 = time.perf_counter()
+        ctrl.observe(np.asarray(info["axis_reward"])[None], info, np.array([terminated]))
+        t3 = time.perf_counter()
+        decision_us = ((t1 - t0) + (t3 - t2)) * 1e6
+        pos = np.asarray(info["pos_m"])
+        cmd = np.asarray(info["cmd_rad"])
+        row = {
+            "step": self.step, "t_s": (self.step + 1) * self.spec.plant.control_period_s,
+            "x_m": float(obs2[0]), "y_m": float(obs2[1]),
+            "true_x_m": float(pos[0]), "true_y_m": float(pos[1]),
+            "vx_m_s": float(obs2[2]), "vy_m_s": float(obs2[3]),
+            "target_x_m": float(self.target[0]), "target_y_m": float(self.target[1]),
+            "tilt_cmd_x_rad": float(cmd[0]), "tilt_cmd_y_rad": float(cmd[1]),
+            "state_x": int(state[0]), "state_y": int(state[1]),
+            "action_x": float(action[0]), "action_y": float(action[1]),
+            "reward_x": float(info["axis_reward"][0]), "reward_y": float(info["axis_reward"][1]),
+            "in_target": bool(info["in_target"]), "decision_us": decision_us,
+            "episode": self.episode, "failed": bool(terminated),
+        }
+        if terminated or truncated:
+            self.episode += 1
+            obs2, _ = env.reset()
+            ctrl.reset(batch=1)
+        self.obs = np.asarray(obs2)
+        return row
+
+    # ---------------------------------------------------------------------------------
+    def _save_checkpoint(self, completed: bool) -> None:
+        state = {
+            "version": CHECKPOINT_VERSION,
+            "spec": self.spec,
+            "step": self.step,
+            "episode": self.episode,
+            "completed": completed,
+            "controller_name": self.spec.controller,
+            "controller": self.ctrl.state_dict(),
+            "env": _env_state(self.env),
+            "obs": self.obs,
+            "trajectory": self.rec.arrays(),
+            "config_text": self.spec.config_text,
+        }
+        atomic_torch_save(self.run_dir / CHECKPOINT_FILE, state)
+
+    def _write_outputs(self, completed: bool, tb) -> Dict[str, Any]:
+        spec = self.spec
+        traj = self.rec.arrays()
+        write_trajectory_csv(self.run_dir / TRAJECTORY_FILE, traj)
+        meta = {"seed": spec.seed, "controller": spec.controller, "mode": spec.mode,
+                "completed": completed,
+                "failures": int(np.sum(traj["failed"])) if len(self.rec) else 0}
+        link = getattr(self.env.unwrapped, "link_stats", None)
+        if link is not None:
+            meta["link"] = link() if callable(link) else link
+        try:
+            metrics = compute_metrics(traj, spec.metrics, meta=meta)
+        except ValueError as exc:
+            if completed:
+                raise
+            metrics = {**meta, "steps": len(self.rec), "error": str(exc),
+                       "params": spec.metrics.to_dict()}
+        write_metrics_json(self.run_dir / METRICS_FILE, metrics)
+        tb.log_final(metrics)
+        if spec.plots and completed:
+            from .evaluation.plots import plot_run
+            plot_run(self.run_dir)
+        return metrics
+
+
+class _Progress:
+    """A tqdm bar on a terminal, plain periodic log lines otherwise."""
+
+    def __init__(self, spec: RunSpec, start: int):
+        self.spec = spec
+        self.bar = None
+        self.t0 = time.perf_counter()
+        self.start = start
+        self.in_target: List[bool] = []
+        self.reward: List[float] = []
+        self.mode = ("bar" if _want_bar(spec.progress) else
+                     "none" if spec.progress == "none" else "log")
+        if self.mode == "bar":
+            from tqdm import tqdm
+            self.bar = tqdm(total=spec.steps, initial=start, unit="step",
+                            desc=f"{spec.mode}:{spec.controller}", dynamic_ncols=True)
+
+    def update(self, step: int, row: Dict[str, Any]) -> None:
+        self.in_target.append(bool(row["in_target"]))
+        self.reward.append(row["reward_x"] + row["reward_y"])
+        window = 250
+        if self.mode == "bar":
+            self.bar.update(1)
+            if step % 25 == 0:
+                self.bar.set_postfix(in_target=f"{np.mean(self.in_target[-window:]):.0%}",
+                                     reward=f"{np.mean(self.reward[-window:]):+.2f}")
+        elif self.mode == "log" and self.spec.log_every and step % self.spec.log_every == 0:
+            rate = (step - self.start) / max(time.perf_counter() - self.t0, 1e-9)
+            print(f"[snnctl] step {step}/{self.spec.steps}  {rate:.0f} steps/s  "
+                  f"in target (last {window}) {np.mean(self.in_target[-window:]):.0%}  "
+                  f"reward {np.mean(self.reward[-window:]):+.2f}", flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

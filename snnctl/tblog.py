@@ -1,0 +1,94 @@
+"""TensorBoard logging of a run (``tb/`` in the run folder).
+
+Scalars per axis (reward, error, in target) and the decision latency every
+``tb_scalar_every`` steps; the plastic D1/D2 weights as histograms and a spike raster of the
+most recent decision as an image every ``tb_every`` steps (controllers that expose
+``weights()`` / ``last_raster()``); the config as text; the final metrics as scalars.
+``tensorboard --logdir`` over a sweep folder shows the runs side by side.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional
+
+import numpy as np
+
+RASTER_SCALE_PX = 4
+"""Each spike of the raster image is drawn as a square of this many pixels."""
+RASTER_GAP_PX = 2
+"""Grey rows separating populations in the raster image."""
+
+
+def raster_image(raster: Mapping[str, np.ndarray]) -> np.ndarray:
+    """(3, H, W) uint8 image of per-population (T, n) spike arrays: neurons down, time right."""
+    blocks = []
+    for name, spikes in raster.items():
+        s = np.asarray(spikes, dtype=bool)
+        if s.ndim != 2 or s.size == 0:
+            continue
+        img = np.where(s.T, 0, 255).astype(np.uint8)  # (n, T): black spikes on white
+        blocks.append(img)
+        blocks.append(np.full((RASTER_GAP_PX, s.shape[0]), 160, dtype=np.uint8))
+    if not blocks:
+        return np.full((3, 1, 1), 255, dtype=np.uint8)
+    width = max(b.shape[1] for b in blocks)
+    blocks = [np.pad(b, ((0, 0), (0, width - b.shape[1])), constant_values=255) for b in blocks]
+    img = np.concatenate(blocks, axis=0)
+    img = np.kron(img, np.ones((RASTER_SCALE_PX, RASTER_SCALE_PX), dtype=np.uint8))
+    return np.repeat(img[None], 3, axis=0)
+
+
+class RunLogger:
+    """Thin wrapper over ``torch.utils.tensorboard.SummaryWriter`` for one run."""
+
+    def __init__(self, log_dir: Path, spec: Any, purge_step: Optional[int] = None):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.spec = spec
+        self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step or None)
+        if not purge_step:
+            text = spec.config_text or repr(spec)
+            self.writer.add_text("config", "```\n" + text + "\n```", 0)
+
+    def log_step(self, step: int, row: Mapping[str, Any], controller: Any) -> None:
+        spec, w = self.spec, self.writer
+        if spec.tb_scalar_every and step % spec.tb_scalar_every == 0:
+            for axis in ("x", "y"):
+                w.add_scalar(f"reward/{axis}", row[f"reward_{axis}"], step)
+                w.add_scalar(f"error_m/{axis}",
+                             row[f"true_{axis}_m"] - row[f"target_{axis}_m"], step)
+            w.add_scalar("in_target", float(row["in_target"]), step)
+            w.add_scalar("decision_us", row["decision_us"], step)
+        if spec.tb_every and step % spec.tb_every == 0:
+            weights = getattr(controller, "weights", None)
+            if callable(weights):
+                for name, value in weights().items():
+                    w.add_histogram(f"weights/{name}", np.asarray(value), step)
+            raster = getattr(controller, "last_raster", None)
+            if callable(raster):
+                w.add_image("spike_raster", raster_image(raster()), step, dataformats="CHW")
+
+    def log_final(self, metrics: Mapping[str, Any]) -> None:
+        step = int(metrics.get("steps", 0) or 0)
+        for key, value in metrics.items():
+            if isinstance(value, (int, float)) and not isinstance(value, bool):
+                self.writer.add_scalar(f"metrics/{key}", value, step)
+            elif isinstance(value, Mapping):
+                for k2, v2 in _flatten(key, value).items():
+                    self.writer.add_scalar(f"metrics/{k2}", v2, step)
+
+    def close(self) -> None:
+        self.writer.flush()
+        self.writer.close()
+
+
+def _flatten(prefix: str, d: Mapping[str, Any]) -> Dict[str, float]:
+    out: Dict[str, float] = {}
+    for k, v in d.items():
+        key = f"{prefix}/{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(key, v))
+        elif isinstance(v, (int, float)) and not isinstance(v, bool):
+            out[key] = float(v)
+    return out

@@ -1,0 +1,219 @@
+"""The ``snnctl`` command line: runs, run folders, bad input, interrupt/resume, sweeps."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from snnctl.evaluation.metrics import REQUIRED_METRIC_KEYS
+from snnctl.evaluation.runfiles import TRAJECTORY_COLUMNS, read_trajectory_csv
+
+SHORT = ["steps=1100", "progress=none", "checkpoint_every=500"]
+ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "PYTHONUNBUFFERED": "1"}
+
+
+def snnctl(args, cwd: Path, timeout: float = 240, check: bool = True):
+    proc = subprocess.run([sys.executable, "-m", "snnctl.cli", *args], cwd=cwd, env=ENV,
+                          capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"snnctl {args} failed ({proc.returncode}):\n{proc.stdout}\n"
+                             f"{proc.stderr}")
+    return proc
+
+
+def run_dirs(root: Path):
+    return sorted(p.parent for p in root.rglob("metrics.json"))
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("default")
+    proc = snnctl(SHORT + ["hydra.run.dir=run", "tb_every=200"], cwd)
+    return cwd / "run", proc
+
+
+def test_default_run_writes_a_complete_run_folder(default_run):
+    run, proc = default_run
+    assert "bdm_snn" in proc.stdout
+    for name in (".hydra/config.yaml", ".hydra/overrides.yaml", "trajectory.csv",
+                 "metrics.json", "checkpoint.pt"):
+        assert (run / name).is_file(), name
+    traj = read_trajectory_csv(run / "trajectory.csv")
+    for col in TRAJECTORY_COLUMNS:
+        assert col in traj and traj[col].shape == (1100,)
+    np.testing.assert_array_equal(traj["step"], np.arange(1100))
+    metrics = json.loads((run / "metrics.json").read_text())
+    for key in REQUIRED_METRIC_KEYS:
+        assert key in metrics, key
+    assert metrics["completed"] is True and metrics["mode"] == "sim"
+    assert metrics["controller"] == "bdm_snn" and metrics["steps"] == 1100
+    for key in ("std_error_x_m", "hf_power_ratio_x", "time_in_target_frac", "decision_us_p50"):
+        assert isinstance(metrics[key], float)
+    assert metrics["params"]["fs_hz"] == pytest.approx(50.0)
+    plots = list((run / "plots").glob("*.png"))
+    assert len(plots) >= 4 and all(p.stat().st_size > 1000 for p in plots)
+
+
+def test_tensorboard_events_are_readable(default_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run, _ = default_run
+    acc = EventAccumulator(str(run / "tb"), size_guidance={"histograms": 0, "images": 0,
+                                                           "scalars": 0, "tensors": 0})
+    acc.Reload()
+    tags = acc.Tags()
+    for tag in ("reward/x", "reward/y", "error_m/x", "in_target", "decision_us"):
+        assert tag in tags["scalars"], tag
+    assert len(acc.Scalars("reward/x")) == 110
+    assert any(t.startswith("weights/") for t in tags["histograms"])
+    assert "spike_raster" in tags["images"]
+    assert "config/text_summary" in tags["tensors"]
+
+
+def test_checkpoint_loads_and_restarts_a_controller(default_run, tmp_path):
+    from snnctl.runner import load_checkpoint
+
+    run, _ = default_run
+    state = load_checkpoint(run)
+    assert state["step"] == 1100 and state["completed"] is True
+    assert state["controller_name"] == "bdm_snn"
+    # checkpoint=PATH starts a new run from the saved weights.
+    proc = snnctl(SHORT + [f"checkpoint={run}", "hydra.run.dir=warm", "plots=false"], tmp_path)
+    assert (tmp_path / "warm" / "metrics.json").is_file(), proc.stdout
+
+
+def test_overrides_take_effect(tmp_path):
+    snnctl(SHORT + ["controller=lqr", "plant.delay_steps=3", "plant.init_pos_m=[0.08,-0.06]",
+                    "plant.turbulence_rate_hz=0.5", "seed=7", "hydra.run.dir=r",
+                    "plots=false"], tmp_path)
+    from snnctl.runner import load_checkpoint
+
+    spec = load_checkpoint(tmp_path / "r")["spec"]
+    assert spec.plant.delay_steps == 3 and spec.plant.turbulence_rate_hz == 0.5
+    assert spec.plant.init_pos_m == (0.08, -0.06) and spec.seed == 7
+    assert spec.controller == "lqr"
+    traj = read_trajectory_csv(tmp_path / "r" / "trajectory.csv")
+    assert abs(traj["true_x_m"][0] - 0.08) < 0.01
+
+
+@pytest.mark.parametrize("override, words", [
+    ("plant.delay_steps=-1", ["delay_steps", "-1"]),
+    ("plant.observer=magic", ["observer", "magic"]),
+    ("plant.not_a_field=1", ["not_a_field"]),
+    ("steps=abc", ["steps", "abc"]),
+    ("controller=nonexistent", ["controller", "nonexistent"]),
+])
+def test_bad_input_fails_with_a_message_naming_it(tmp_path, override, words):
+    proc = snnctl(SHORT + [override], tmp_path, check=False)
+    assert proc.returncode != 0
+    out = proc.stdout + proc.stderr
+    for w in words:
+        assert w in out, out
+
+
+def test_help_and_cfg_show_the_groups(tmp_path):
+    proc = snnctl(["--help"], tmp_path)
+    for group in ("mode:", "plant:", "controller:", "eval:"):
+        assert group in proc.stdout
+    job = snnctl(["--cfg", "job", "mode=ppo"], tmp_path).stdout
+    assert "name: ppo" in job and "total_timesteps" in job
+
+
+def compose(overrides):
+    from hydra import compose as hydra_compose, initialize_config_dir
+
+    from snnctl.cli import CONF_DIR, build_spec, register_schemas
+
+    register_schemas()
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+        cfg = hydra_compose(config_name="config", overrides=overrides)
+    return build_spec(cfg)
+
+
+@pytest.mark.parametrize("overrides, mode, controller", [
+    ([], "sim", "bdm_snn"),
+    (["mode=ppo"], "ppo", "ppo"),
+    (["mode=serial", "serial.url=loop://"], "serial", "bdm_snn"),
+    (["controller=pd"], "sim", "pd"),
+    (["controller=lqr", "plant=frictionless"], "sim", "lqr"),
+    (["controller.state_space=10"], "sim", "bdm_snn"),
+])
+def test_every_mode_composes_into_typed_objects(overrides, mode, controller):
+    spec = compose(overrides)
+    assert spec.mode == mode and spec.controller == controller
+    if "plant=frictionless" in overrides:
+        assert spec.plant.rolling_resistance == 0 and spec.plant.viscous_friction == 0
+    if "controller.state_space=10" in overrides:
+        assert spec.task.state_space == 10
+    if mode == "serial":
+        assert spec.serial.url == "loop://"
+    if mode == "ppo":
+        assert spec.ppo.total_timesteps > 0
+
+
+def test_sigterm_saves_then_resume_equals_uninterrupted(tmp_path):
+    args = ["steps=1500", "progress=none", "checkpoint_every=100", "plots=false",
+            "plant.turbulence_rate_hz=1.0", "seed=3"]
+    proc = subprocess.Popen([sys.executable, "-m", "snnctl.cli", *args, "hydra.run.dir=cut"],
+                            cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    ckpt = tmp_path / "cut" / "checkpoint.pt"
+    deadline = time.time() + 120
+    while not ckpt.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, (out, err)
+    assert "resume=" in err
+    metrics = json.loads((tmp_path / "cut" / "metrics.json").read_text())
+    assert metrics["completed"] is False
+    partial = read_trajectory_csv(tmp_path / "cut" / "trajectory.csv")
+    assert 0 < partial["step"].size < 1500
+
+    snnctl([f"resume={tmp_path / 'cut'}", "hydra.run.dir=resume_log"], tmp_path)
+    snnctl(args + ["hydra.run.dir=whole"], tmp_path)
+    cut = read_trajectory_csv(tmp_path / "cut" / "trajectory.csv")
+    whole = read_trajectory_csv(tmp_path / "whole" / "trajectory.csv")
+    assert json.loads((tmp_path / "cut" / "metrics.json").read_text())["completed"] is True
+    for col in whole:
+        if col != "decision_us":
+            np.testing.assert_array_equal(cut[col], whole[col], err_msg=col)
+    from snnctl.runner import load_checkpoint
+
+    a = load_checkpoint(tmp_path / "cut")["controller"]
+    b = load_checkpoint(tmp_path / "whole")["controller"]
+    for name in ("weights",):
+        if name in a:
+            for k in a[name]:
+                np.testing.assert_array_equal(np.asarray(a[name][k]), np.asarray(b[name][k]))
+
+
+def test_a_run_never_overwrites_another(tmp_path):
+    snnctl(SHORT + ["controller=lqr", "hydra.run.dir=same", "plots=false"], tmp_path)
+    proc = snnctl(SHORT + ["controller=lqr", "hydra.run.dir=same"], tmp_path, check=False)
+    assert proc.returncode != 0 and "already holds a run" in proc.stderr
+
+
+@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+def test_sweep_2x2_writes_four_complete_folders(tmp_path, launcher):
+    args = ["-m", "seed=0,1", "controller=pd,lqr", "steps=1100", "progress=none",
+            "plots=false", f"hydra/launcher={launcher}", "hydra.sweep.dir=sweep"]
+    if launcher == "joblib":
+        args.append("hydra.launcher.n_jobs=2")
+    snnctl(args, tmp_path)
+    dirs = run_dirs(tmp_path / "sweep")
+    assert len(dirs) == 4
+    seen = set()
+    for d in dirs:
+        m = json.loads((d / "metrics.json").read_text())
+        assert m["completed"] is True
+        seen.add((m["seed"], m["controller"]))
+    assert seen == {(0, "pd"), (1, "pd"), (0, "lqr"), (1, "lqr")}
