@@ -4,10 +4,10 @@
 # serial = snnctl.hardware.config.SerialConfig, ppo = baselines.ppo.PPOConfig.
 defaults:
   - run_schema
-  - mode: sim            # sim | ppo | serial: what runs
   - plant: default       # default | frictionless | turbulent | rig
   - task: default        # the per-axis decision problem: regions, rewards, decoder tilts
   - controller: bdm_snn  # bdm_snn | pd | lqr | ppo | region_policy
+  - mode: sim            # sim | ppo | serial: what runs (mode=ppo selects controller=ppo)
   - eval: default        # metrics parameters (Welch PSD, cut-off, evaluation window)
   - serial: default      # the serial link (mode=serial)
   - ppo: default         # PPO hyperparameters (mode=ppo)

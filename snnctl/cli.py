@@ -234,6 +234,11 @@ def _task(cfg: Any) -> int:
     except ValueError as exc:
         print(f"snnctl: error: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # noqa: BLE001 - e.g. a serial link fault; data is on disk
+        if type(exc).__name__ not in ("SerialLinkError", "PlateFaultError"):
+            raise
+        print(f"snnctl: error: {exc} (the run's data so far is in {run_dir})", file=sys.stderr)
+        return 1
     summary = {k: metrics.get(k) for k in ("time_in_target_frac", "time_to_target_s",
                                            "std_error_x_m", "std_error_y_m",
                                            "decision_us_p50")}

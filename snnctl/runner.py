@@ -38,7 +38,7 @@ from .controllers.base import Controller
 from .envs import decision as dp
 from .envs.ball_on_plate import BallOnPlateEnv
 from .envs.params import PlantParams
-from .evaluation.metrics import MetricsParams, compute_metrics
+from .evaluation.metrics import MetricsParams, compute_metrics, incomplete_metrics
 from .evaluation.runfiles import (METRICS_FILE, TRAJECTORY_FILE, write_metrics_json,
                                   write_trajectory_csv)
 from .io import atomic_torch_save, atomic_write_text
@@ -365,14 +365,15 @@ def _env_state(env) -> Any:
     inner = env.unwrapped
     if hasattr(inner, "get_state"):
         return inner.get_state()
-    return {"batch": inner.batch}
+    batch = getattr(inner, "batch", None)  # a real plate has no state to save
+    return None if batch is None else {"batch": batch}
 
 
 def _restore_env(env, state: Any) -> None:
     inner = env.unwrapped
     if hasattr(inner, "set_state"):
         inner.set_state(state)
-    else:
+    elif state is not None:
         inner.batch = state["batch"]
 
 
@@ -395,18 +396,23 @@ class _Loop:
         tb = RunLogger(self.run_dir / "tb", spec, purge_step=self.step)
         bar = _Progress(spec, self.step)
         try:
-            with signals.installed():
-                while self.step < spec.steps:
-                    row = self._one_step()
-                    self.rec.add(row)
-                    self.step += 1
-                    tb.log_step(self.step, row, self.ctrl)
-                    bar.update(self.step, row)
-                    if spec.checkpoint_every and self.step % spec.checkpoint_every == 0 \
-                            and self.step < spec.steps:
-                        self._save_checkpoint(completed=False)
-                    if signals.signum is not None:
-                        break
+            try:
+                with signals.installed():
+                    while self.step < spec.steps:
+                        row = self._one_step()
+                        self.rec.add(row)
+                        self.step += 1
+                        tb.log_step(self.step, row, self.ctrl)
+                        bar.update(self.step, row)
+                        if spec.checkpoint_every and self.step % spec.checkpoint_every == 0 \
+                                and self.step < spec.steps:
+                            self._save_checkpoint(completed=False)
+                        if signals.signum is not None:
+                            break
+            except BaseException:
+                # A link fault, a second Ctrl-C, a bug: keep everything recorded so far.
+                self._save_partial(tb)
+                raise
             completed = self.step >= spec.steps
             self._save_checkpoint(completed=completed)
             metrics = self._write_outputs(completed, tb)
@@ -451,6 +457,17 @@ class _Loop:
         return row
 
     # ---------------------------------------------------------------------------------
+    def _save_partial(self, tb) -> None:
+        """Best effort after a failure: checkpoint, trajectory and metrics (completed false)."""
+        try:
+            self._save_checkpoint(completed=False)
+        except Exception as exc:  # noqa: BLE001 - never mask the original error
+            log.error("could not write the checkpoint: %s", exc)
+        try:
+            self._write_outputs(False, tb)
+        except Exception as exc:  # noqa: BLE001
+            log.error("could not write the run outputs: %s", exc)
+
     def _save_checkpoint(self, completed: bool) -> None:
         state = {
             "version": CHECKPOINT_VERSION,
@@ -482,7 +499,7 @@ class _Loop:
         except ValueError as exc:
             if completed:
                 raise
-            metrics = {**meta, "steps": len(self.rec), "error": str(exc),
+            metrics = {**incomplete_metrics(meta, len(self.rec), str(exc)),
                        "params": spec.metrics.to_dict()}
         write_metrics_json(self.run_dir / METRICS_FILE, metrics)
         tb.log_final(metrics)

@@ -202,7 +202,7 @@ def test_a_run_never_overwrites_another(tmp_path):
     assert proc.returncode != 0 and "already holds a run" in proc.stderr
 
 
-@pytest.mark.parametrize("launcher", ["basic", "joblib"])
+@pytest.mark.parametrize("launcher", ["basic", "joblib", "submitit_local"])
 def test_sweep_2x2_writes_four_complete_folders(tmp_path, launcher):
     args = ["-m", "seed=0,1", "controller=pd,lqr", "steps=1100", "progress=none",
             "plots=false", f"hydra/launcher={launcher}", "hydra.sweep.dir=sweep"]

@@ -45,10 +45,10 @@ REQUIRED_METRIC_KEYS = (
 """Keys every ``metrics.json`` has (the run-folder contract of issue 4)."""
 
 NON_METRIC_KEYS = ("steps", "seed", "controller", "mode", "completed", "params",
-                   "eval_start_step", "eval_steps", "position_source")
+                   "eval_start_step", "eval_steps", "position_source", "error")
 """Keys of a metrics dict that describe the run rather than score it (not averaged)."""
 
-TRAJECTORY_INPUTS = ("t_s", "true_x_m", "true_y_m", "target_x_m", "target_y_m",
+TRAJECTORY_INPUTS = ("true_x_m", "true_y_m", "target_x_m", "target_y_m",
                      "tilt_cmd_x_rad", "tilt_cmd_y_rad", "decision_us")
 """Trajectory columns :func:`compute_metrics` reads."""
 
@@ -414,12 +414,38 @@ def error_signal_m(traj: Mapping[str, np.ndarray]) -> np.ndarray:
                      - np.asarray(traj["target_y_m"], dtype=np.float64)], axis=1)
 
 
+def run_clock_s(n_steps: int, fs_hz: float) -> np.ndarray:
+    """Time since the run started of each of ``n_steps`` rows, s: ``(k + 1) / fs_hz``.
+
+    Row k is logged after the (k+1)-th control step. For a single simulated episode this is the
+    ``t_s`` column; unlike ``t_s`` (the plant clock, restarted at every episode reset) it is
+    monotonic over a whole run.
+    """
+    return (np.arange(int(n_steps), dtype=np.float64) + 1.0) / float(fs_hz)
+
+
 def _json_number(x: Optional[float]) -> Optional[float]:
     """A float, or None for NaN/inf/None (metrics.json never holds NaN)."""
     if x is None:
         return None
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+def incomplete_metrics(meta: Mapping[str, Any], steps: int, reason: str) -> Dict[str, Any]:
+    """A ``metrics.json`` body for a run that could not be scored (e.g. the ball fell before
+    the evaluation window was long enough): every required metric ``None``,
+    ``completed: False`` and ``error: reason``; the comparison lists such runs, never
+    averages them."""
+    missing_meta = [k for k in META_KEYS if k not in meta]
+    if missing_meta:
+        raise ValueError(f"meta lacks key(s) {missing_meta}; required: {list(META_KEYS)}")
+    out: Dict[str, Any] = {k: None for k in REQUIRED_METRIC_KEYS}
+    out.update(meta)
+    out["steps"] = int(steps)
+    out["completed"] = False
+    out["error"] = str(reason)
+    return out
 
 
 def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
@@ -438,10 +464,13 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
         ``hf_power_ratio_{x,y}`` (at ``cutoff_hz``) and ``hf_power_ratio_{x,y}_<fc>hz`` (at
         each extra cut-off), ``spectral_decay_{x,y}_db_dec``, ``time_in_target_frac``,
         ``control_effort_rms_rad`` (and ``_x``/``_y``), ``control_effort_change_rms_rad``.
-        Over the whole run: ``time_to_target_s`` (``None`` when the target is never held for
-        ``hold_s``), ``decision_us_p50``/``_p99``/``_max``. Plus ``steps``,
+        Over the whole run: ``time_to_target_s`` on the run clock (:func:`run_clock_s`;
+        ``None`` when the target is never held for ``hold_s``), ``decision_us_p50``/``_p99``/
+        ``_max``. Plus ``steps``,
         ``eval_start_step``, ``eval_steps``, ``position_source`` ("true") and the meta keys.
-        Undefined values (e.g. the HF ratio of a constant error) are ``None``, never NaN.
+        Undefined values are ``None``, never NaN: the HF ratios and the decay of an axis
+        whose error is exactly constant over the window (no spectrum), latencies without any
+        timed decision, ``time_to_target_s`` when never held.
     Raises:
         ValueError: missing columns/meta keys, unequal column lengths, or an evaluation
         window shorter than ``params.nperseg``.
@@ -454,7 +483,7 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
         raise ValueError(f"trajectory lacks column(s) {missing}; required: "
                          f"{list(TRAJECTORY_INPUTS)}")
     lengths = {c: int(np.asarray(traj[c]).shape[0]) for c in TRAJECTORY_INPUTS}
-    n = lengths["t_s"]
+    n = lengths["true_x_m"]
     if len(set(lengths.values())) != 1:
         raise ValueError(f"trajectory columns have unequal lengths: {lengths}")
     if n < 1:
@@ -477,14 +506,19 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
     out["mean_radial_error_m"], out["rms_radial_error_m"] = radial_error_stats_m(e_w)
     for k, axis in enumerate("xy"):
         f, psd = welch_psd(e_w[:, k], p.fs_hz, p.nperseg, p.window, p.overlap_frac, p.detrend)
-        out[f"hf_power_ratio_{axis}"] = _json_number(hf_power_ratio(f, psd, p.cutoff_hz))
+        # An exactly constant error (a ball resting in the friction dead zone, no noise) has
+        # no spectrum: detrending leaves only rounding residue, whose "ratio" means nothing.
+        flat = bool(np.ptp(e_w[:, k]) == 0)
+        hf = {fc: None if flat else _json_number(hf_power_ratio(f, psd, fc))
+              for fc in (p.cutoff_hz,) + p.extra_cutoffs_hz}
+        out[f"hf_power_ratio_{axis}"] = hf[p.cutoff_hz]
         for fc in p.extra_cutoffs_hz:
-            out[hf_key(axis, fc)] = _json_number(hf_power_ratio(f, psd, fc))
-        out[f"spectral_decay_{axis}_db_dec"] = _json_number(
+            out[hf_key(axis, fc)] = hf[fc]
+        out[f"spectral_decay_{axis}_db_dec"] = None if flat else _json_number(
             spectral_decay_db_per_decade(f, psd, p.decay_band_hz))
     inside = in_target_mask(err, p.target_half_width_m)
-    t_s = np.asarray(traj["t_s"], dtype=np.float64)
-    out["time_to_target_s"] = time_to_target_s(inside, t_s, p.hold_s, p.fs_hz)
+    out["time_to_target_s"] = time_to_target_s(inside, run_clock_s(n, p.fs_hz), p.hold_s,
+                                               p.fs_hz)
     out["time_in_target_frac"] = time_in_target_frac(inside[win])
     cmd = np.stack([np.asarray(traj["tilt_cmd_x_rad"], dtype=np.float64),
                     np.asarray(traj["tilt_cmd_y_rad"], dtype=np.float64)], axis=1)[win]

@@ -30,7 +30,7 @@ from typing import Any, Dict, Mapping
 import numpy as np
 
 from ..io import PathLike, atomic_write_json, atomic_write_text
-from .metrics import REQUIRED_METRIC_KEYS
+from .metrics import META_KEYS, REQUIRED_METRIC_KEYS, MetricsParams, compute_metrics
 
 TRAJECTORY_FILE = "trajectory.csv"
 """Name of the per-step trajectory file in a run folder."""
@@ -166,13 +166,22 @@ def _sanitise(obj: Any) -> Any:
 def write_metrics_json(path: PathLike, metrics: Mapping[str, Any]) -> Path:
     """Write ``metrics.json`` atomically (NaN/inf become ``null``).
 
-    Raises ``ValueError`` if a key of :data:`~snnctl.evaluation.metrics.REQUIRED_METRIC_KEYS`
-    is missing.
+    Every key of :data:`~snnctl.evaluation.metrics.REQUIRED_METRIC_KEYS` must be present,
+    except in an incomplete run (``completed`` False, which must be given, with ``seed``,
+    ``controller``, ``mode``): its missing metrics are written as ``null``. Raises
+    ``ValueError`` naming the missing keys otherwise.
     """
-    missing = [k for k in REQUIRED_METRIC_KEYS if k not in metrics]
+    body = dict(metrics)
+    if body.get("completed") is False:
+        lacking_meta = [k for k in META_KEYS if k not in body]
+        if lacking_meta:
+            raise ValueError(f"metrics lack key(s) {lacking_meta}")
+        for key in REQUIRED_METRIC_KEYS:
+            body.setdefault(key, None)
+    missing = [k for k in REQUIRED_METRIC_KEYS if k not in body]
     if missing:
         raise ValueError(f"metrics lack key(s) {missing}")
-    return atomic_write_json(path, _sanitise(metrics))
+    return atomic_write_json(path, _sanitise(body))
 
 
 def read_metrics_json(path: PathLike) -> Dict[str, Any]:
@@ -189,3 +198,18 @@ def read_metrics_json(path: PathLike) -> Dict[str, Any]:
     if missing:
         raise ValueError(f"{path}: lacks key(s) {missing}")
     return data
+
+
+def evaluate_run(run_dir: PathLike, params: MetricsParams, *, meta: Mapping[str, Any]
+                 ) -> Dict[str, Any]:
+    """The evaluator of a run folder: score its ``trajectory.csv`` with
+    :func:`~snnctl.evaluation.metrics.compute_metrics` and write ``metrics.json``.
+
+    Returns the metrics. Raises what :func:`read_trajectory_csv` and ``compute_metrics``
+    raise (e.g. ``ValueError`` for an evaluation window shorter than ``params.nperseg``; the
+    caller may then write :func:`~snnctl.evaluation.metrics.incomplete_metrics`).
+    """
+    run = Path(run_dir)
+    metrics = compute_metrics(read_trajectory_csv(run / TRAJECTORY_FILE), params, meta=meta)
+    write_metrics_json(run / METRICS_FILE, metrics)
+    return metrics

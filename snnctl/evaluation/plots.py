@@ -1,0 +1,208 @@
+"""Figures of one run (``plots/`` of a run folder) and of several overlaid (the comparison).
+
+matplotlib's object API with the Agg canvas (no pyplot, no global backend state); every PNG is
+written atomically. Each figure function takes a list of ``(label, trajectory)`` pairs so the
+same drawing serves one run (one pair) and a comparison (one pair per group).
+
+The error shown is the metrics' error: true position - target (m).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from pathlib import Path
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from ..io import PathLike, atomic_write_bytes
+from .metrics import MetricsParams, error_signal_m, eval_window, radial_error_m, welch_psd
+from .runfiles import METRICS_FILE, PLOTS_DIR, TRAJECTORY_FILE, read_metrics_json, \
+    read_trajectory_csv
+
+DPI = 110
+"""Resolution of the PNGs, dots per inch."""
+FIG_SIZE_IN = (7.0, 4.5)
+"""Size of the single-panel figures, inches (width, height)."""
+FIG_SIZE_TWO_IN = (7.0, 6.5)
+"""Size of the two-panel (x over y) figures, inches."""
+
+FIGURE_FILES = ("trajectory.png", "distance_to_target.png", "error.png", "tilt_commands.png",
+                "error_psd.png")
+"""PNG file names written by :func:`plot_run` and :func:`write_overlay_figures`."""
+
+MIN_PLOT_NPERSEG = 8
+"""Shortest Welch segment (samples) a figure will draw a PSD with."""
+
+
+Labelled = Sequence[Tuple[str, Mapping[str, np.ndarray]]]
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def _time(traj: Mapping[str, np.ndarray]) -> np.ndarray:
+    return np.asarray(traj["t_s"], dtype=np.float64)
+
+
+def figure_trajectory(runs: Labelled, target_half_width_m: float) -> Figure:
+    """Ball path (true position) on the plate, with the target region of the first run."""
+    fig = Figure(figsize=FIG_SIZE_IN)
+    ax = fig.add_subplot(1, 1, 1)
+    for label, traj in runs:
+        x, y = np.asarray(traj["true_x_m"]), np.asarray(traj["true_y_m"])
+        line, = ax.plot(x, y, lw=0.8, label=label)
+        ax.plot(x[:1], y[:1], "o", color=line.get_color(), ms=5)
+    if runs:
+        tx, ty = float(runs[0][1]["target_x_m"][-1]), float(runs[0][1]["target_y_m"][-1])
+        w = target_half_width_m
+        ax.plot([tx - w, tx + w, tx + w, tx - w, tx - w], [ty - w, ty - w, ty + w, ty + w, ty - w],
+                "k--", lw=1, label="target region")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title("Ball trajectory on the plate (o: start)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def figure_distance(runs: Labelled, target_half_width_m: float) -> Figure:
+    """Distance of the ball (true position) to the target over time."""
+    fig = Figure(figsize=FIG_SIZE_IN)
+    ax = fig.add_subplot(1, 1, 1)
+    for label, traj in runs:
+        ax.plot(_time(traj), radial_error_m(error_signal_m(traj)), lw=0.8, label=label)
+    ax.axhline(target_half_width_m, color="k", ls="--", lw=1, label="target half width")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("distance to target (m)")
+    ax.set_title("Distance to target")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _two_axis_figure(runs: Labelled, columns: Tuple[str, str], ylabel: str, title: str
+                     ) -> Figure:
+    fig = Figure(figsize=FIG_SIZE_TWO_IN)
+    axes = [fig.add_subplot(2, 1, k + 1) for k in range(2)]
+    for k, ax in enumerate(axes):
+        for label, traj in runs:
+            ax.plot(_time(traj), np.asarray(traj[columns[k]]), lw=0.8, label=label)
+        ax.set_ylabel(f"{'xy'[k]}: {ylabel}")
+        ax.grid(True, lw=0.3)
+    axes[0].set_title(title)
+    axes[1].set_xlabel("t (s)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def figure_error(runs: Labelled) -> Figure:
+    """Per-axis error (true position - target) over time."""
+    with_err = []
+    for label, traj in runs:
+        e = error_signal_m(traj)
+        t = dict(traj)
+        t["error_x_m"], t["error_y_m"] = e[:, 0], e[:, 1]
+        with_err.append((label, t))
+    return _two_axis_figure(with_err, ("error_x_m", "error_y_m"), "error (m)",
+                            "Position error per axis")
+
+
+def figure_tilt(runs: Labelled) -> Figure:
+    """Commanded tilts per axis over time."""
+    return _two_axis_figure(runs, ("tilt_cmd_x_rad", "tilt_cmd_y_rad"), "tilt cmd (rad)",
+                            "Commanded tilts")
+
+
+def psd_for_plot(traj: Mapping[str, np.ndarray], params: MetricsParams
+                 ) -> Tuple[np.ndarray, np.ndarray, int]:
+    """Welch PSD of each axis' error over the evaluation window, for a figure.
+
+    Returns ``(f_hz (F,), psd (F, 2) in m^2/Hz, nperseg used)``. When the window is shorter
+    than ``params.nperseg`` the figure uses the largest power of two that fits (>= 8) and says
+    so in its title (the metrics themselves refuse such a signal).
+    """
+    e = error_signal_m(traj)
+    e_w = e[eval_window(e.shape[0], params.eval_window_frac)]
+    nperseg = params.nperseg
+    if e_w.shape[0] < nperseg:
+        nperseg = 2 ** int(math.floor(math.log2(max(e_w.shape[0], 1))))
+        if nperseg < MIN_PLOT_NPERSEG:
+            raise ValueError(f"evaluation window of {e_w.shape[0]} samples is too short for "
+                             f"an error PSD (need >= {MIN_PLOT_NPERSEG})")
+    spectra = [welch_psd(e_w[:, k], params.fs_hz, nperseg, params.window, params.overlap_frac,
+                         params.detrend) for k in range(2)]
+    return spectra[0][0], np.stack([spectra[0][1], spectra[1][1]], axis=1), nperseg
+
+
+def figure_psd(spectra: Sequence[Tuple[str, np.ndarray, np.ndarray]], cutoff_hz: float,
+               note: str = "") -> Figure:
+    """Per-axis error PSD, log-log, all entries overlaid, cut-off f_c marked.
+
+    ``spectra``: ``(label, f_hz (F,), psd (F, 2))``; the DC bin is not drawn.
+    """
+    fig = Figure(figsize=FIG_SIZE_TWO_IN)
+    axes = [fig.add_subplot(2, 1, k + 1) for k in range(2)]
+    for k, ax in enumerate(axes):
+        for label, f, p in spectra:
+            sel = (f > 0) & (p[:, k] > 0)
+            ax.loglog(f[sel], p[sel, k], lw=0.9, label=label)
+        ax.axvline(cutoff_hz, color="k", ls="--", lw=1, label=f"f_c = {cutoff_hz:g} Hz")
+        ax.set_ylabel(f"{'xy'[k]}: PSD (m$^2$/Hz)")
+        ax.grid(True, which="both", lw=0.3)
+    axes[0].set_title("Error power spectral density (Welch)" + (f" {note}" if note else ""))
+    axes[1].set_xlabel("f (Hz)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def write_overlay_figures(out_dir: PathLike, runs: Labelled,
+                          spectra: Sequence[Tuple[str, np.ndarray, np.ndarray]],
+                          params: MetricsParams, psd_note: str = "") -> List[Path]:
+    """Write the five figures of :data:`FIGURE_FILES` into ``out_dir``; returns their paths.
+
+    ``runs`` feed the time-domain figures, ``spectra`` the PSD figure (see
+    :func:`figure_psd`); ``params`` gives the target half width and the cut-off.
+    """
+    out = Path(out_dir)
+    figures = (figure_trajectory(runs, params.target_half_width_m),
+               figure_distance(runs, params.target_half_width_m),
+               figure_error(runs), figure_tilt(runs),
+               figure_psd(spectra, params.cutoff_hz, psd_note))
+    return [_save(fig, out / name) for fig, name in zip(figures, FIGURE_FILES)]
+
+
+def run_params(metrics: Optional[Mapping[str, object]]) -> MetricsParams:
+    """The :class:`MetricsParams` recorded in a run's metrics (``"params"``), else defaults."""
+    if metrics and isinstance(metrics.get("params"), Mapping):
+        return MetricsParams.from_dict(metrics["params"])  # type: ignore[arg-type]
+    return MetricsParams()
+
+
+def plot_run(run_dir: PathLike) -> List[Path]:
+    """Write ``plots/`` of one run folder: trajectory on the plate, distance to target and
+    per-axis error over time, commanded tilts, error PSD per axis (the evaluation window).
+
+    Reads ``trajectory.csv`` and, when present, the parameters recorded in ``metrics.json``
+    (otherwise :class:`MetricsParams` defaults). Returns the PNG paths.
+    """
+    run = Path(run_dir)
+    traj = read_trajectory_csv(run / TRAJECTORY_FILE)
+    metrics: Dict[str, object] = {}
+    if (run / METRICS_FILE).exists():
+        metrics = read_metrics_json(run / METRICS_FILE)
+    params = run_params(metrics)
+    label = str(metrics.get("controller", run.name))
+    f, p, used = psd_for_plot(traj, params)
+    note = "" if used == params.nperseg else f"(nperseg={used}: run shorter than {params.nperseg})"
+    return write_overlay_figures(run / PLOTS_DIR, [(label, traj)], [(label, f, p)], params, note)

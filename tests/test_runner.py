@@ -1,0 +1,150 @@
+"""The runner in-process: interrupt + resume is bit-exact; the comparison over real runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+
+import numpy as np
+import pytest
+
+from snnctl import runner
+from snnctl.envs import DecisionParams, PlantParams
+from snnctl.evaluation.metrics import MetricsParams, compute_metrics
+from snnctl.evaluation.runfiles import read_trajectory_csv
+
+METRICS = MetricsParams(nperseg=128)
+PLANT = PlantParams(turbulence_rate_hz=1.0)
+
+
+class _Interrupter:
+    """Wraps a controller and raises SIGINT in the process at its ``at``-th decision, once."""
+
+    fired = False
+
+    def __init__(self, inner, at: int):
+        self.inner, self.at, self.calls = inner, at, 0
+        self.name = "interrupting"
+
+    def reset(self, batch=1, seed=None):
+        self.inner.reset(batch=batch, seed=seed)
+
+    def predict(self, obs):
+        self.calls += 1
+        if self.calls == self.at and not _Interrupter.fired:
+            _Interrupter.fired = True
+            signal.raise_signal(signal.SIGINT)
+        return self.inner.predict(obs)
+
+    def observe(self, axis_reward, info, terminated):
+        self.inner.observe(axis_reward, info, terminated)
+
+    def state_dict(self):
+        return self.inner.state_dict()
+
+    def load_state_dict(self, state):
+        self.inner.load_state_dict(state)
+
+    def weights(self):
+        return self.inner.weights()
+
+
+def _snn(spec, run_dir):
+    from snnctl.controllers.snn import BDMSNNController
+    from snnctl.snn.config import BDMSNNConfig
+
+    return _Interrupter(BDMSNNController(spec.plant, spec.task, BDMSNNConfig(), seed=spec.seed),
+                        at=333)
+
+
+def spec(**changes) -> runner.RunSpec:
+    base = runner.RunSpec(mode="sim", seed=4, steps=800, plant=PLANT, task=DecisionParams(),
+                          controller="interrupting", metrics=METRICS, checkpoint_every=100,
+                          progress="none", plots=False, tb_every=0, tb_scalar_every=0)
+    return dataclasses.replace(base, **changes)
+
+
+def test_sigint_then_resume_equals_uninterrupted_run(tmp_path):
+    runner.register_controller("interrupting", _snn)
+    _Interrupter.fired = False
+    with pytest.raises(runner.RunInterrupted) as info:
+        runner.run(spec(), tmp_path / "cut")
+    assert info.value.step == 333 and info.value.exit_code == 130
+    assert "resume=" in str(info.value)
+    partial = json.loads((tmp_path / "cut" / "metrics.json").read_text())
+    assert partial["completed"] is False
+    assert read_trajectory_csv(tmp_path / "cut" / "trajectory.csv")["step"].size == 333
+
+    runner.resume(tmp_path / "cut")
+    runner.run(spec(), tmp_path / "whole")  # _Interrupter.fired: no interrupt this time
+    cut = read_trajectory_csv(tmp_path / "cut" / "trajectory.csv")
+    whole = read_trajectory_csv(tmp_path / "whole" / "trajectory.csv")
+    assert cut["step"].size == 800
+    for col in whole:
+        if col != "decision_us":
+            np.testing.assert_array_equal(cut[col], whole[col], err_msg=col)
+    a = runner.load_checkpoint(tmp_path / "cut")
+    b = runner.load_checkpoint(tmp_path / "whole")
+    assert a["completed"] and b["completed"]
+    import torch
+
+    def flat(state, prefix=""):
+        out = {}
+        for k, v in state.items():
+            if isinstance(v, dict):
+                out.update(flat(v, f"{prefix}{k}."))
+            elif isinstance(v, torch.Tensor):
+                out[prefix + k] = v
+        return out
+
+    wa, wb = flat(a["controller"]), flat(b["controller"])
+    assert wa.keys() == wb.keys() and len(wa) > 0
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+
+
+def test_resume_of_a_completed_run_is_refused(tmp_path):
+    runner.run(spec(controller="lqr", controller_config=_lqr_config(), steps=300,
+                    checkpoint_every=0), tmp_path / "done")
+    with pytest.raises(ValueError, match="nothing to resume"):
+        runner.resume(tmp_path / "done")
+
+
+def _lqr_config():
+    from baselines.classical import LQRConfig
+
+    return LQRConfig()
+
+
+def _pd_config():
+    from baselines.classical import PDConfig
+
+    return PDConfig()
+
+
+def test_comparison_over_real_runner_folders(tmp_path):
+    """Run folders written by the real runner: the table equals the recomputed metrics."""
+    from snnctl.evaluation.compare import compare
+
+    for name, cfg in (("lqr", _lqr_config()), ("pd", _pd_config())):
+        for seed in (0, 1, 2):
+            runner.run(spec(controller=name, controller_config=cfg, seed=seed, steps=400,
+                            plots=True, checkpoint_every=0), tmp_path / "sweep" / f"{name}_{seed}")
+    groups, records = compare([tmp_path / "sweep"], tmp_path / "report")
+    summary = (tmp_path / "report" / "summary.csv").read_text().splitlines()
+    assert len(summary) == 1 + 2
+    header = summary[0].split(",")
+    for line in summary[1:]:
+        row = dict(zip(header, line.split(",")))
+        ctrl = row["controller"]
+        values = []
+        for seed in (0, 1, 2):
+            traj = read_trajectory_csv(tmp_path / "sweep" / f"{ctrl}_{seed}" / "trajectory.csv")
+            m = compute_metrics(traj, METRICS, meta={"seed": seed, "controller": ctrl,
+                                                     "mode": "sim", "completed": True})
+            values.append(m["std_error_x_m"])
+        assert float(row["std_error_x_m"]) == pytest.approx(np.mean(values), rel=1e-9)
+        assert int(row["n_runs"]) == 3
+    pngs = list((tmp_path / "report").glob("*.png"))
+    assert pngs and all(p.stat().st_size > 1000 for p in pngs)
