@@ -17,18 +17,16 @@ otherwise (:data:`REWARDS`).
 from __future__ import annotations
 
 import dataclasses
-import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple
 
-import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 from gymnasium.utils import seeding
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
@@ -56,10 +54,11 @@ class PPOConfig:
     SB3 defaults where they serve; the tuned values are marked "tuned" with the reason.
     """
 
-    total_timesteps: int = 300_000
-    """Training budget in environment steps (all plates together). Tuned: the default trains
-    in under 10 minutes on the shared 2-core machine (measured with
-    ``benchmarks/bench_baselines.py``)."""
+    total_timesteps: int = 500_000
+    """Training budget in environment steps (all plates together; SB3 completes the last
+    rollout, so it trains ``ceil(total/rollout)*rollout`` steps). Tuned: the default trained in
+    145 s (3400 steps/s, shared 2-core machine, ``benchmarks/ppo_acceptance.py``), well under
+    10 minutes; about 100k steps already hold the ball in target >90 % of training steps."""
     seed: int = 42
     """Seed of SB3 (torch, numpy, action space) and of the training plates (plate i: seed+i)."""
     n_envs: int = 8
@@ -190,14 +189,23 @@ class PlateVecEnv(VecEnv):
         self.batch = PlateBatch(plant, decision, n_envs)
         self.target = np.asarray(plant.target_m, dtype=np.float64)
         self._actions = np.zeros((n_envs, 2))
-        self._started = False
+        # Plates start with fresh-entropy streams until :meth:`seed` gives them seeds.
+        for i in range(n_envs):
+            self.batch.noise.set_generator(i, seeding.np_random()[0])
 
     def reset(self) -> np.ndarray:
-        gens = [seeding.np_random(s)[0] for s in self._seeds]
-        self.batch.reset(np.arange(self.num_envs), generators=gens)
+        """Reset every plate. A plate given a seed by :meth:`seed` (SB3 calls it with the
+        model's seed: plate i gets ``seed + i``) restarts its stream from that seed; the others
+        continue their own stream."""
+        plates = np.arange(self.num_envs)
+        seeded = np.array([s is not None for s in self._seeds], dtype=bool)
+        if seeded.any():
+            gens = [seeding.np_random(self._seeds[i])[0] for i in plates[seeded]]
+            self.batch.reset(plates[seeded], generators=gens)
+        if (~seeded).any():
+            self.batch.reset(plates[~seeded])
         self._reset_seeds()
         self._reset_options()
-        self._started = True
         return self.batch.observation()
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -210,9 +218,9 @@ class PlateVecEnv(VecEnv):
         cmd = np.clip(a, -1.0, 1.0) * self.plant.max_tilt_rad
         axis_reward, failed = self.batch.step(cmd)
         obs = self.batch.observation()
-        err = self.batch.state.pos_m - self.target
-        radial = np.sqrt((err ** 2).sum(axis=1))
-        in_target = np.all(np.abs(err) <= self.decision.d_target_m, axis=1)
+        info = self.batch.info()
+        in_target = info["in_target"]
+        radial = np.sqrt(((info["pos_m"] - self.target) ** 2).sum(axis=1))
         reward = axis_reward.sum(axis=1)
         if self.reward_mode == "error":
             reward = reward - self.error_penalty_per_m * radial
@@ -310,10 +318,13 @@ class PPOController:
     def predict(self, obs: np.ndarray) -> np.ndarray:
         """Actions (B, 2) in [-1, 1] for observations (B, 4); deterministic."""
         o = as_batch(obs).astype(np.float32)
-        with torch.no_grad():
-            t = torch.as_tensor(o)
-            action = self.model.policy._predict(t, deterministic=True)
-        return np.clip(action.numpy().astype(np.float64), -1.0, 1.0)
+        policy = self.model.policy
+        with torch.inference_mode():
+            # The deterministic Gaussian action is its mean: the same operations as SB3's
+            # ``policy._predict(obs, deterministic=True)``, without building a distribution.
+            features = policy.extract_features(torch.as_tensor(o), policy.pi_features_extractor)
+            mean = policy.action_net(policy.mlp_extractor.forward_actor(features))
+        return np.clip(mean.numpy().astype(np.float64), -1.0, 1.0)
 
     def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
                 terminated: np.ndarray) -> None:
@@ -363,7 +374,7 @@ def train_ppo(plant: PlantParams, decision: dp.DecisionParams, config: PPOConfig
     try:
         model = make_model(plant, decision, config, run_dir / TB_DIRNAME)
         metrics = TrainingMetricsCallback()
-        model.learn(total_timesteps=config.total_timesteps, callback=CallbackList([metrics]),
+        model.learn(total_timesteps=config.total_timesteps, callback=metrics,
                     log_interval=config.log_interval, tb_log_name="ppo",
                     progress_bar=progress_bar)
         save_model(model, run_dir / MODEL_FILENAME)

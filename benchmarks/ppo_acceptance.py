@@ -14,6 +14,7 @@ outside for the rest of the episode). Acceptance: median >= 0.90.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -90,7 +91,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"trained {config.total_timesteps} steps in {train_s:.1f} s "
               f"({config.total_timesteps / train_s:.0f} steps/s); model "
               f"{args.run_dir / MODEL_FILENAME}")
-        for ts, err_mm, frac in controller.training_curve[::max(1, len(controller.training_curve) // 10)]:
+        curve = controller.training_curve
+        for ts, err_mm, frac in curve[::max(1, len(curve) // 10)]:
             print(f"  train t={ts:8d}  pos_error={err_mm:6.2f} mm  in_target={frac:.3f}")
         controller = PPOController.load(args.run_dir / MODEL_FILENAME)
     else:
@@ -109,8 +111,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
           f"(acceptance >= {ACCEPT_FRACTION}: {'PASS' if ok else 'FAIL'})")
     if args.load is None:
         atomic_write_json(args.run_dir / "acceptance.json", {
-            "config": {k: (list(v) if isinstance(v, tuple) else v)
-                       for k, v in vars(config).items()},
+            "config": dataclasses.asdict(config),
             "train_wall_s": train_s, "seeds": seeds, "fraction_in_target": frac.tolist(),
             "error_std_mm": std_mm.tolist(), "failed": failed.tolist(), "median": median,
             "pass": ok})

@@ -155,10 +155,8 @@ def make_controller(spec: RunSpec, run_dir: Optional[Path] = None) -> Controller
         raise ValueError(f"controller={spec.controller!r} is unknown; allowed: "
                          f"{sorted(_CONTROLLERS)}")
     ctrl = _CONTROLLERS[spec.controller](spec, run_dir)
-    if spec.checkpoint:
+    if spec.checkpoint and spec.controller != "ppo":  # PPO's factory loads its own model
         state = load_checkpoint(spec.checkpoint)
-        if spec.controller == "ppo":
-            return ctrl  # the factory loaded the model itself
         if state.get("controller_name") != spec.controller:
             raise ValueError(f"checkpoint={spec.checkpoint!r} holds controller "
                              f"{state.get('controller_name')!r}, not {spec.controller!r}")
