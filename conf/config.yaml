@@ -7,6 +7,7 @@ defaults:
   - plant: default       # default | frictionless | turbulent | rig
   - task: default        # the per-axis decision problem: regions, rewards, decoder tilts
   - controller: bdm_snn  # bdm_snn | pd | lqr | ppo | region_policy
+  - rule: null           # the BDM-SNN's learning rule: snnctl (its default) | braincog
   - mode: sim            # sim | ppo | serial: what runs (mode=ppo selects controller=ppo)
   - eval: default        # metrics parameters (Welch PSD, cut-off, evaluation window)
   - serial: default      # the serial link (mode=serial)

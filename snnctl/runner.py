@@ -230,11 +230,18 @@ def _ppo_model_path(path: str) -> Path:
     return p / PPO_MODEL_FILE if p.is_dir() else p
 
 
-def make_env(spec: RunSpec):
+SERIAL_RECORD_FILE = "serial_record.json"
+"""Where a serial run's link record is saved (on close and on a fatal link error)."""
+
+
+def make_env(spec: RunSpec, run_dir: Optional[Path] = None):
     """The env of the run: the simulated plate, or the plate behind ``spec.serial``."""
     if spec.mode == "serial":
         from .hardware.serial_env import SerialPlateEnv
-        return SerialPlateEnv(spec.serial, params=spec.plant, decision=spec.task)
+        config = spec.serial
+        if run_dir is not None and not config.record_path:
+            config = config.replace(record_path=str(Path(run_dir) / SERIAL_RECORD_FILE))
+        return SerialPlateEnv(config, params=spec.plant, decision=spec.task)
     return BallOnPlateEnv(params=spec.plant, decision=spec.task)
 
 
@@ -324,7 +331,7 @@ def run(spec: RunSpec, run_dir: Path) -> Dict[str, Any]:
                              f"resume={run_dir}")
     run_dir.mkdir(parents=True, exist_ok=True)
     ctrl = make_controller(spec, run_dir)
-    env = make_env(spec)
+    env = make_env(spec, run_dir)
     try:
         obs, _ = env.reset(seed=spec.seed)
         ctrl.reset(batch=1, seed=spec.seed)
@@ -347,7 +354,7 @@ def resume(path: str | Path, spec_override: Optional[RunSpec] = None) -> Dict[st
     restart = str(run_dir) if spec.controller == "ppo" else None
     ctrl = make_controller(dataclasses.replace(spec, checkpoint=restart), run_dir)
     ctrl.load_state_dict(state["controller"])
-    env = make_env(spec)
+    env = make_env(spec, run_dir)
     try:
         env.reset(seed=spec.seed)
         _restore_env(env, state["env"])

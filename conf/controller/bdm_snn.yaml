@@ -1,4 +1,5 @@
 # The BDM-SNN learning online by R-STDP (snnctl.snn.config.BDMSNNConfig fields).
+# The learning rule: controller.rule=snnctl (default) | braincog, or the group rule=braincog.
 defaults:
   - bdm_snn_schema
   - _self_

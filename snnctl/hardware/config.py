@@ -33,6 +33,10 @@ import math
 from dataclasses import dataclass
 from typing import Any, Dict, Tuple
 
+import numpy as np
+
+from .protocol import URAD_PER_RAD
+
 TIMINGS = ("lockstep", "streaming")
 
 Pair = Tuple[float, float]
@@ -81,6 +85,37 @@ class RigCalibration:
         if not all(abs(t) < lim for t, lim in zip(self.tilt_trim_rad, self.servo_limit_rad)):
             raise ValueError(f"tilt_trim_rad={self.tilt_trim_rad!r} must be within "
                              f"servo_limit_rad={self.servo_limit_rad!r}")
+
+
+    # --- the calibration itself ----------------------------------------------------
+    def position_m(self, raw_x: float, raw_y: float) -> np.ndarray:
+        """(2,) ball position in metres (plate axes) of a POS reading in raw units."""
+        raw = np.array([raw_x, raw_y], dtype=np.float64)
+        return (np.asarray(self.touch_sign) * (raw - np.asarray(self.touch_centre))
+                * np.asarray(self.touch_m_per_unit))
+
+    def tilt_limit_rad(self, host_limit_rad: float) -> np.ndarray:
+        """(2,) largest |wire tilt| per axis: min(host limit, servo limit)."""
+        return np.minimum(float(host_limit_rad), np.asarray(self.servo_limit_rad))
+
+    def wire_tilt_urad(self, tilt_rad: np.ndarray, host_limit_rad: float
+                       ) -> Tuple[np.ndarray, np.ndarray]:
+        """Tilt command (2,) in plate axes -> (wire tilt (2,) int µrad, tilt (2,) rad the
+        plate will apply in plate axes). The wire value is within the limits whatever
+        ``tilt_rad`` is (NaN counts as 0)."""
+        host = float(host_limit_rad)
+        wire_urad = np.zeros(2, dtype=np.int64)
+        applied = np.zeros(2)
+        for k, t in enumerate(np.asarray(tilt_rad, dtype=np.float64).reshape(2).tolist()):
+            lim = min(host, self.servo_limit_rad[k])
+            t = t if math.isfinite(t) else 0.0
+            w = self.tilt_sign[k] * min(max(t, -lim), lim) + self.tilt_trim_rad[k]
+            w = min(max(w, -lim), lim)
+            # Round toward zero so that rounding can never leave the limit.
+            wire_urad[k] = math.trunc(w * URAD_PER_RAD)
+            applied[k] = self.tilt_sign[k] * (wire_urad[k] / URAD_PER_RAD
+                                              - self.tilt_trim_rad[k])
+        return wire_urad, applied
 
 
 RIG_PRESETS: Dict[str, RigCalibration] = {

@@ -1,0 +1,16 @@
+"""Serial hardware backend: protocol v1, the serial Gymnasium env, rig calibration, the plate
+emulator (``snnctl-emulator``) and the sim-to-real calibration (:mod:`.sim2real`).
+
+The runner needs :class:`SerialConfig`, :class:`SerialPlateEnv` and
+``LinkStats.as_dict()`` (via :meth:`SerialPlateEnv.link_stats`).
+"""
+
+from .config import RIG_PRESETS, TIMINGS, RigCalibration, SerialConfig
+from .protocol import LinkStats, ParseError, Reject, encode, parse_line, try_parse
+from .serial_env import PlateFaultError, PlateLink, SerialLinkError, SerialPlateEnv
+
+__all__ = [
+    "RIG_PRESETS", "TIMINGS", "RigCalibration", "SerialConfig", "LinkStats", "ParseError",
+    "Reject", "encode", "parse_line", "try_parse", "PlateFaultError", "PlateLink",
+    "SerialLinkError", "SerialPlateEnv",
+]

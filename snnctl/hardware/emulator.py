@@ -1,0 +1,591 @@
+"""Plate emulator: a pseudo-terminal that behaves as a ball-on-plate speaking protocol v1.
+
+Run ``snnctl-emulator [flags]`` or ``python -m snnctl.hardware.emulator [flags]``. It creates
+a pseudo-terminal, prints the path of its slave end as the first line on stdout (open it as
+``serial.url=/dev/pts/N``) and runs the simulator's physics
+(:func:`snnctl.envs.physics.plant_step`) with its *own* :class:`~snnctl.envs.PlantParams`,
+which may differ from the host's (a reality gap: ``--delay-steps 2 --friction-scale 2
+--noise-scale 3``, or any field with ``--plant name=value``).
+
+Timing (``--mode``):
+
+* ``lockstep``: each CMD advances one control period and is answered by one POS whose ack
+  is that CMD's seq. A CMD repeating the last seq (the host's resend) is answered with the
+  last POS again without advancing. HELLO is answered with HELLO, LEVEL is not answered.
+* ``realtime``: the plate advances every control period of wall time and streams one POS
+  per period carrying the ack of the last CMD received.
+
+Watchdog: no CMD for ``--watchdog-s`` (0.5 s) of wall time and the plate goes level.
+
+Fault injection (each a flag; random draws come from ``--seed``): ``--corrupt-rate`` and
+``--drop-rate`` per outgoing line (corruptions cycle through the parser's reject reasons and
+are logged with the reason the host must count), ``--fault-max-consecutive`` (at most this
+many faulted lines in a row; 1 models sparse independent faults that the host's single
+resend always survives), ``--latency-s`` + ``--jitter-s`` (extra delay before each line),
+``--stall-after N --stall-s S`` (after N POS frames nothing passes for S s), ``--disconnect-after
+N`` (after N POS frames the emulator closes the terminal and exits), ``--touch-loss-after N
+--touch-loss-frames M`` (POS frames N..N+M-1 report touch = 0).
+
+``--log PATH`` appends one JSON object per line (JSON Lines, flushed per event so that the
+log survives a kill) for every line received (``cmd`` with the raw wire tilt, ``level``,
+``hello``, ``bad_input``), every POS sent (``pos`` with the true position) and every injected
+fault (``fault``), plus ``watchdog``, ``respawn``, ``start`` and ``exit`` events.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import select
+import signal
+import sys
+import time
+import tty
+from dataclasses import dataclass
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ..envs.params import PlantParams
+from ..envs.physics import NoiseStreams, initial_state, measure, plant_step
+from . import protocol as pr
+
+MODES = ("lockstep", "realtime")
+WATCHDOG_S = 0.5
+"""Spec: a plate that receives no CMD for 0.5 s goes level."""
+FIRMWARE_ID = "snnctl-emulator"
+CORRUPTIONS = (pr.Reject.BAD_CHECKSUM, pr.Reject.NO_DOLLAR, pr.Reject.TOO_LONG,
+               pr.Reject.NOT_INTEGER, pr.Reject.FIELD_COUNT, pr.Reject.UNKNOWN_TYPE)
+"""Kinds of corruption injected, in turn; each is the reason the host's parser reports."""
+READ_CHUNK_BYTES = 4096
+IDLE_POLL_S = 0.05
+"""Longest sleep of the I/O loop when nothing is due (bounds the reaction to signals)."""
+STOP_GRACE_S = 0.05
+"""After a stop signal, how long to wait for lines still in the pty (e.g. the host's LEVEL)."""
+FAULT_STREAM = 1
+"""Second seed word of the fault-injection generator (independent of the plant's noise, so
+that faults do not change the ball's trajectory)."""
+EXIT_DISCONNECT = 3
+"""Exit status after ``--disconnect-after``."""
+
+
+@dataclass(frozen=True)
+class EmulatorConfig:
+    """Everything the emulator does besides the plant (which is a :class:`PlantParams`)."""
+
+    mode: str = "lockstep"
+    """"lockstep" (one POS per CMD) or "realtime" (POS streamed every control period)."""
+    seed: int = 0
+    """Seed of the plant's random streams and (as a separate stream) of the faults."""
+    watchdog_s: float = WATCHDOG_S
+    """No CMD for this long (wall time): the plate goes level."""
+    respawn_s: float = 1.0
+    """Plate time after the ball left the plate until it is put back (an operator)."""
+    firmware_id: str = FIRMWARE_ID
+    """Name in the HELLO answer."""
+    corrupt_rate: float = 0.0
+    """Probability that an outgoing line is corrupted (kinds in turn: :data:`CORRUPTIONS`)."""
+    drop_rate: float = 0.0
+    """Probability that an outgoing line is dropped."""
+    fault_max_consecutive: int = 1
+    """At most this many faulted (dropped or corrupted) lines in a row."""
+    latency_s: float = 0.0
+    """Extra delay before each outgoing line."""
+    jitter_s: float = 0.0
+    """Plus a uniform random delay in [0, jitter_s]."""
+    stall_after: int = -1
+    """POS frames after which the link stalls (-1: never)."""
+    stall_s: float = 0.0
+    """Length of the stall (wall time): nothing is answered, CMDs are ignored."""
+    disconnect_after: int = -1
+    """POS frames after which the emulator disconnects (-1: never)."""
+    touch_loss_after: int = -1
+    """First POS frame reporting touch = 0 (-1: never)."""
+    touch_loss_frames: int = 0
+    """Number of POS frames reporting touch = 0."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode={self.mode!r} is unknown; allowed: {MODES}")
+        for f in ("corrupt_rate", "drop_rate"):
+            v = getattr(self, f)
+            if not 0.0 <= v < 1.0:
+                raise ValueError(f"{f}={v!r} must be in [0, 1)")
+        if self.corrupt_rate + self.drop_rate >= 1.0:
+            raise ValueError("corrupt_rate + drop_rate must be < 1")
+        for f in ("watchdog_s", "respawn_s"):
+            if getattr(self, f) <= 0:
+                raise ValueError(f"{f}={getattr(self, f)!r} must be > 0")
+        for f in ("latency_s", "jitter_s", "stall_s"):
+            if getattr(self, f) < 0:
+                raise ValueError(f"{f}={getattr(self, f)!r} must be >= 0")
+        if self.fault_max_consecutive < 1:
+            raise ValueError(f"fault_max_consecutive={self.fault_max_consecutive!r} must "
+                             "be >= 1")
+        if self.touch_loss_frames < 0:
+            raise ValueError(f"touch_loss_frames={self.touch_loss_frames!r} must be >= 0")
+        pr._check_text("firmware_id", self.firmware_id)
+
+
+def corrupt_line(line: bytes, kind: pr.Reject) -> bytes:
+    """A damaged copy of a valid ``line`` that the parser rejects for exactly ``kind``."""
+    text = line.rstrip(b"\n")
+    body = text[1:text.rfind(b"*")]
+    fields = body.split(b",")
+    if kind is pr.Reject.BAD_CHECKSUM:
+        # Change one digit of the body, keep the old checksum.
+        idx = max(i for i, b in enumerate(body) if 48 <= b <= 57)
+        digit = bytes([48 + (body[idx] - 48 + 1) % 10])
+        return b"$" + body[:idx] + digit + body[idx + 1:] + text[text.rfind(b"*"):] + b"\n"
+    if kind is pr.Reject.NO_DOLLAR:
+        return text[1:] + b"\n"
+    if kind is pr.Reject.TOO_LONG:
+        fields[-1] = b"0" * pr.MAX_LINE_BYTES + fields[-1]
+        return pr.frame(b",".join(fields))
+    if kind is pr.Reject.NOT_INTEGER:
+        fields[-1] = b"x" + fields[-1]
+        return pr.frame(b",".join(fields))
+    if kind is pr.Reject.FIELD_COUNT:
+        return pr.frame(b",".join(fields[:-1]))
+    if kind is pr.Reject.UNKNOWN_TYPE:
+        return pr.frame(b"Q" + body)
+    raise ValueError(f"kind={kind!r} cannot be injected; allowed: {CORRUPTIONS}")
+
+
+class PlateEmulator:
+    """The emulated plate without I/O: lines in, timed lines out.
+
+    :meth:`receive` takes received bytes and returns the lines to send, each with the delay
+    (s) before it may leave; :meth:`tick` advances the real-time mode. ``log`` is called with
+    one dict per event.
+    """
+
+    def __init__(self, plant: PlantParams, config: EmulatorConfig,
+                 log: Optional[Callable[[Dict[str, Any]], None]] = None):
+        self.plant = plant
+        self.config = config
+        self._log = log or (lambda event: None)
+        self._rng = np.random.default_rng(config.seed)
+        self._fault_rng = np.random.default_rng([config.seed, FAULT_STREAM])
+        self.noise = NoiseStreams(plant, [self._rng])
+        self.state = initial_state(plant, self._rng, 1)
+        self.meas_m = measure(self.state, plant, self.noise.next())
+        self.splitter = pr.LineSplitter()
+        self.stats = pr.LinkStats()
+        self.cmd_rad = np.zeros((1, 2))
+        self.ack = pr.ACK_NONE
+        self.last_reply: Optional[bytes] = None
+        self.frames = 0
+        self.consecutive_faults = 0
+        self.corruption_index = 0
+        self.injected: Dict[str, int] = {"drop": 0, **{k.value: 0 for k in CORRUPTIONS}}
+        self.last_cmd_wall = None
+        self.watchdog_fired = False
+        self.off_plate_s = 0.0
+        self.clock_s = 0.0
+        """The plate's clock: runs on whatever the ball does (the physics freezes a failed
+        plate's time)."""
+        self.stall_until = -1.0
+        self.disconnect = False
+
+    # --- physics ---------------------------------------------------------------------
+    def _advance(self) -> None:
+        noise = self.noise.next()
+        self.state = plant_step(self.state, self.cmd_rad, self.plant, noise)
+        self.meas_m = measure(self.state, self.plant, noise)
+        self.clock_s += self.plant.control_period_s
+        if self.state.failed[0]:
+            self.off_plate_s += self.plant.control_period_s
+            if self.off_plate_s >= self.config.respawn_s:
+                self.state = initial_state(self.plant, self._rng, 1)
+                self.off_plate_s = 0.0
+                self._log({"ev": "respawn", "pos_m": self.state.pos_m[0].tolist()})
+
+    def _pos_line(self) -> bytes:
+        frame = self.frames
+        self.frames += 1
+        cfg = self.config
+        lost = (cfg.touch_loss_after >= 0
+                and cfg.touch_loss_after <= frame < cfg.touch_loss_after + cfg.touch_loss_frames)
+        touch = 0 if (lost or self.state.failed[0]) else 1
+        xy = np.round(self.meas_m[0] * pr.UM_PER_M).astype(np.int64) if touch else (0, 0)
+        xy = np.clip(xy, -pr.MAX_ABS_FIELD, pr.MAX_ABS_FIELD)
+        t_us = int(round(self.clock_s * 1e6))
+        self._log({"ev": "pos", "frame": frame, "ack": self.ack, "t_us": t_us,
+                   "touch": touch, "true_pos_m": self.state.pos_m[0].tolist(),
+                   "tilt_rad": self.state.tilt_rad[0].tolist()})
+        return pr.encode_pos(self.ack, t_us, int(xy[0]), int(xy[1]), touch)
+
+    # --- output with faults ----------------------------------------------------------
+    def _emit(self, line: bytes, now: float) -> List[Tuple[bytes, float]]:
+        cfg = self.config
+        if now < self.stall_until:
+            self._log({"ev": "fault", "kind": "stall", "line": line.decode("ascii").strip()})
+            return []
+        delay = cfg.latency_s + (self._fault_rng.uniform(0.0, cfg.jitter_s)
+                                 if cfg.jitter_s > 0 else 0.0)
+        u = self._fault_rng.random()
+        if self.consecutive_faults < cfg.fault_max_consecutive and u < cfg.drop_rate:
+            self.consecutive_faults += 1
+            self.injected["drop"] += 1
+            self._log({"ev": "fault", "kind": "drop", "line": line.decode("ascii").strip()})
+            return []
+        if self.consecutive_faults < cfg.fault_max_consecutive \
+                and u < cfg.drop_rate + cfg.corrupt_rate:
+            kind = CORRUPTIONS[self.corruption_index % len(CORRUPTIONS)]
+            self.corruption_index += 1
+            self.consecutive_faults += 1
+            self.injected[kind.value] += 1
+            bad = corrupt_line(line, kind)
+            self._log({"ev": "fault", "kind": "corrupt", "reason": kind.value,
+                       "line": line.decode("ascii").strip()})
+            return [(bad, delay)]
+        self.consecutive_faults = 0
+        self.stats.frames_sent += 1
+        return [(line, delay)]
+
+    def _after_frame(self, now: float) -> None:
+        cfg = self.config
+        if cfg.stall_after >= 0 and self.frames == cfg.stall_after:
+            self.stall_until = now + cfg.stall_s
+            self._log({"ev": "stall", "until_s": cfg.stall_s})
+        if cfg.disconnect_after >= 0 and self.frames >= cfg.disconnect_after:
+            self.disconnect = True
+
+    # --- input -----------------------------------------------------------------------
+    def receive(self, data: bytes, now: float) -> List[Tuple[bytes, float]]:
+        """Handle received bytes at wall time ``now`` (s); returns (line, delay_s) to send."""
+        out: List[Tuple[bytes, float]] = []
+        for item in self.splitter.feed(data):
+            if isinstance(item, pr.Reject):
+                self.stats.discard(item)
+                self._log({"ev": "bad_input", "reason": item.value})
+                continue
+            msg, reason = pr.try_parse(item, pr.TO_PLATE)
+            if msg is None:
+                self.stats.discard(reason)
+                self._log({"ev": "bad_input", "reason": reason.value,
+                           "line": item.decode("ascii", "replace").strip()})
+                continue
+            self.stats.frames_received += 1
+            stalled = now < self.stall_until
+            if isinstance(msg, pr.Hello):
+                self._log({"ev": "hello", "stalled": stalled})
+                out += self._emit(pr.encode(pr.HelloReply(pr.PROTOCOL_VERSION,
+                                                          self.config.firmware_id)), now)
+            elif isinstance(msg, pr.Level):
+                self.cmd_rad = np.zeros((1, 2))
+                self._log({"ev": "level", "stalled": stalled})
+            elif isinstance(msg, pr.Cmd):
+                self._log({"ev": "cmd", "seq": msg.seq, "tx_urad": msg.tx_urad,
+                           "ty_urad": msg.ty_urad, "stalled": stalled})
+                if stalled:
+                    continue
+                self.last_cmd_wall = now
+                self.watchdog_fired = False
+                out += self._on_cmd(msg, now)
+        return out
+
+    def _on_cmd(self, msg: pr.Cmd, now: float) -> List[Tuple[bytes, float]]:
+        cmd = np.array([[msg.tx_urad, msg.ty_urad]], dtype=np.float64) / pr.URAD_PER_RAD
+        if self.config.mode == "realtime":
+            self.cmd_rad = cmd
+            self.ack = msg.seq
+            return []
+        if msg.seq == self.ack and self.last_reply is not None:
+            self._log({"ev": "resend_answered", "seq": msg.seq})
+            return self._emit(self.last_reply, now)
+        self.cmd_rad = cmd
+        self.ack = msg.seq
+        self._advance()
+        self.last_reply = self._pos_line()
+        out = self._emit(self.last_reply, now)
+        self._after_frame(now)
+        return out
+
+    # --- time ------------------------------------------------------------------------
+    def check_watchdog(self, now: float) -> None:
+        """Go level when no CMD arrived for ``watchdog_s`` of wall time."""
+        if self.last_cmd_wall is None or self.watchdog_fired:
+            return
+        if now - self.last_cmd_wall >= self.config.watchdog_s:
+            self.cmd_rad = np.zeros((1, 2))
+            self.watchdog_fired = True
+            self._log({"ev": "watchdog", "idle_s": now - self.last_cmd_wall})
+
+    def tick(self, now: float) -> List[Tuple[bytes, float]]:
+        """Real-time mode: advance one control period and stream one POS."""
+        self.check_watchdog(now)
+        self._advance()
+        out = self._emit(self._pos_line(), now)
+        self._after_frame(now)
+        return out
+
+
+class InProcessPort:
+    """A pyserial-like port wired to a :class:`PlateEmulator` in the same process (lock-step
+    tests without a pseudo-terminal). Line delays are ignored; ``read`` waits ``timeout``
+    when nothing is queued, like a silent serial line."""
+
+    def __init__(self, emulator: PlateEmulator):
+        self.emulator = emulator
+        self.timeout: Optional[float] = 0.1
+        self._out = bytearray()
+        self.is_open = True
+        self.written = bytearray()
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self._out)
+
+    def write(self, data: bytes) -> int:
+        if not self.is_open:
+            raise OSError("port closed")
+        self.written += data
+        for line, _ in self.emulator.receive(bytes(data), time.monotonic()):
+            self._out += line
+        return len(data)
+
+    def inject(self, data: bytes) -> None:
+        """Queue raw bytes as if the plate had sent them."""
+        self._out += data
+
+    def read(self, size: int = 1) -> bytes:
+        if not self.is_open:
+            raise OSError("port closed")
+        if not self._out:
+            time.sleep(self.timeout or 0.0)
+            return b""
+        data = bytes(self._out[:size])
+        del self._out[:size]
+        return data
+
+    def reset_input_buffer(self) -> None:
+        self._out.clear()
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.is_open = False
+
+
+# --- I/O ----------------------------------------------------------------------------
+class _JsonLog:
+    """JSON Lines event log, flushed per event."""
+
+    def __init__(self, path: Optional[str]):
+        self._file = open(path, "a", encoding="utf-8") if path else None
+        self._t0 = time.monotonic()
+
+    def __call__(self, event: Dict[str, Any]) -> None:
+        if self._file is None:
+            return
+        event = {"wall_s": round(time.monotonic() - self._t0, 6), **event}
+        self._file.write(json.dumps(event) + "\n")
+        self._file.flush()
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def _parse_value(text: str) -> Any:
+    low = text.strip().lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("none", "null"):
+        return None
+    if "," in text:
+        return tuple(_parse_value(t) for t in text.split(","))
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def plant_from_args(args: argparse.Namespace) -> PlantParams:
+    """The emulator's own :class:`PlantParams` from the CLI flags."""
+    kw: Dict[str, Any] = {}
+    for item in args.plant or []:
+        if "=" not in item:
+            raise ValueError(f"--plant {item!r} must be name=value")
+        name, value = item.split("=", 1)
+        kw[name.strip()] = _parse_value(value)
+    base = PlantParams.from_kwargs(kw)
+    changes: Dict[str, Any] = {}
+    if args.delay_steps is not None:
+        changes["delay_steps"] = args.delay_steps
+    if args.inertia_factor is not None:
+        changes["inertia_factor"] = args.inertia_factor
+    if args.friction_scale != 1.0:
+        changes["viscous_friction"] = base.viscous_friction * args.friction_scale
+        changes["rolling_resistance"] = base.rolling_resistance * args.friction_scale
+    if args.noise_scale != 1.0:
+        changes["pos_noise_std_m"] = base.pos_noise_std_m * args.noise_scale
+    if args.init_pos is not None:
+        changes["init_pos_m"] = tuple(args.init_pos)
+    if args.walls:
+        changes["walls"] = True
+    return base.replace(**changes)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="snnctl-emulator", description=__doc__.split("\n")[0])
+    p.add_argument("--mode", choices=MODES, default="lockstep")
+    p.add_argument("--seed", type=int, default=0)
+    g = p.add_argument_group("plant (the reality gap)")
+    g.add_argument("--plant", action="append", metavar="NAME=VALUE",
+                   help="any PlantParams field, repeatable (e.g. --plant servo_tau_s=0.05)")
+    g.add_argument("--delay-steps", type=int, default=None)
+    g.add_argument("--friction-scale", type=float, default=1.0,
+                   help="multiplies viscous_friction and rolling_resistance")
+    g.add_argument("--noise-scale", type=float, default=1.0, help="multiplies pos_noise_std_m")
+    g.add_argument("--inertia-factor", type=float, default=None)
+    g.add_argument("--init-pos", type=float, nargs=2, default=None, metavar=("X_M", "Y_M"))
+    g.add_argument("--walls", action="store_true", help="real-rig mode: walls at the edge")
+    g.add_argument("--respawn-s", type=float, default=1.0)
+    f = p.add_argument_group("fault injection")
+    f.add_argument("--corrupt-rate", type=float, default=0.0)
+    f.add_argument("--drop-rate", type=float, default=0.0)
+    f.add_argument("--fault-max-consecutive", type=int, default=1)
+    f.add_argument("--latency-s", type=float, default=0.0)
+    f.add_argument("--jitter-s", type=float, default=0.0)
+    f.add_argument("--stall-after", type=int, default=-1)
+    f.add_argument("--stall-s", type=float, default=0.0)
+    f.add_argument("--disconnect-after", type=int, default=-1)
+    f.add_argument("--touch-loss-after", type=int, default=-1)
+    f.add_argument("--touch-loss-frames", type=int, default=0)
+    p.add_argument("--watchdog-s", type=float, default=WATCHDOG_S)
+    p.add_argument("--firmware-id", default=FIRMWARE_ID)
+    p.add_argument("--log", default=None, help="JSON Lines event log (every command received)")
+    p.add_argument("--exit-after-s", type=float, default=0.0,
+                   help="exit after this many seconds of wall time (0: run until signalled)")
+    return p
+
+
+def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
+    return EmulatorConfig(
+        mode=args.mode, seed=args.seed, watchdog_s=args.watchdog_s, respawn_s=args.respawn_s,
+        firmware_id=args.firmware_id, corrupt_rate=args.corrupt_rate, drop_rate=args.drop_rate,
+        fault_max_consecutive=args.fault_max_consecutive, latency_s=args.latency_s,
+        jitter_s=args.jitter_s, stall_after=args.stall_after, stall_s=args.stall_s,
+        disconnect_after=args.disconnect_after, touch_loss_after=args.touch_loss_after,
+        touch_loss_frames=args.touch_loss_frames)
+
+
+class _Stop(Exception):
+    pass
+
+
+def serve(master_fd: int, emu: PlateEmulator, log: _JsonLog, exit_after_s: float = 0.0) -> int:
+    """I/O loop on the pty master until a signal, ``exit_after_s`` or a disconnect."""
+    period = emu.plant.control_period_s
+    realtime = emu.config.mode == "realtime"
+    pending: List[Tuple[float, bytes]] = []  # (due wall time, line), in order
+    start = time.monotonic()
+    next_tick = start + period
+    while True:
+        now = time.monotonic()
+        if exit_after_s > 0 and now - start >= exit_after_s:
+            return 0
+        waits = [IDLE_POLL_S]
+        if pending:
+            waits.append(pending[0][0] - now)
+        if realtime:
+            waits.append(next_tick - now)
+        ready, _, _ = select.select([master_fd], [], [], max(0.0, min(waits)))
+        now = time.monotonic()
+        out: List[Tuple[bytes, float]] = []
+        if ready:
+            try:
+                data = os.read(master_fd, READ_CHUNK_BYTES)
+            except (BlockingIOError, InterruptedError):
+                data = b""
+            except OSError:  # no slave open (EIO): nothing to read
+                data = b""
+                time.sleep(IDLE_POLL_S)
+            if data:
+                out += emu.receive(data, now)
+        if realtime and now >= next_tick:
+            out += emu.tick(now)
+            next_tick += period
+            if now - next_tick > period:  # overloaded: resynchronise, do not burst
+                next_tick = now + period
+        else:
+            emu.check_watchdog(now)
+        for line, delay in out:
+            pending.append((now + delay, line))
+        if len(out) > 0 and any(d > 0 for _, d in out):
+            pending.sort(key=lambda item: item[0])
+        while pending and pending[0][0] <= time.monotonic():
+            _, line = pending.pop(0)
+            try:
+                os.write(master_fd, line)
+            except BlockingIOError:
+                log({"ev": "overflow", "line": line.decode("ascii", "replace").strip()})
+        if emu.disconnect:
+            time.sleep(STOP_GRACE_S)  # let the host read the last frame, then hang up
+            log({"ev": "disconnect", "frames": emu.frames})
+            return EXIT_DISCONNECT
+
+
+def _drain_input(master_fd: int, emu: PlateEmulator) -> None:
+    """Process (log) what the host sent before a stop signal, answering nothing."""
+    try:
+        while select.select([master_fd], [], [], STOP_GRACE_S)[0]:
+            data = os.read(master_fd, READ_CHUNK_BYTES)
+            if not data:
+                break
+            emu.receive(data, time.monotonic())
+    except (OSError, _Stop):
+        pass
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Console entry point ``snnctl-emulator``; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        plant = plant_from_args(args)
+        config = config_from_args(args)
+    except ValueError as err:
+        print(f"snnctl-emulator: {err}", file=sys.stderr)
+        return 2
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    os.set_blocking(master, False)
+    path = os.ttyname(slave)
+    log = _JsonLog(args.log)
+    emu = PlateEmulator(plant, config, log)
+
+    def _on_signal(signum, frame):
+        raise _Stop(signum)
+
+    old = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    log({"ev": "start", "path": path, "mode": config.mode,
+         "plant": dataclasses.asdict(plant), "config": dataclasses.asdict(config)})
+    print(path, flush=True)
+    status = 0
+    try:
+        status = serve(master, emu, log, args.exit_after_s)
+    except _Stop:
+        status = 0
+        _drain_input(master, emu)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        log({"ev": "exit", "status": status, "frames": emu.frames, "injected": emu.injected,
+             "discards": emu.stats.discards})
+        log.close()
+        os.close(master)
+        os.close(slave)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
