@@ -164,9 +164,13 @@ def make_controller(spec: RunSpec, run_dir: Optional[Path] = None) -> Controller
     return ctrl
 
 
+_BUILTIN_REGISTERED = []
+
+
 def _register_builtin() -> None:
-    if _CONTROLLERS:
+    if _BUILTIN_REGISTERED:
         return
+    _BUILTIN_REGISTERED.append(True)
     from .controllers.base import RegionPolicyController
 
     register_controller("region_policy",

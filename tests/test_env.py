@@ -152,3 +152,34 @@ def test_render_draws_ball_where_it_is():
     red = (img[..., 0] == 200) & (img[..., 1] == 40)
     rows, cols = np.nonzero(red)
     assert rows.mean() < 128 and cols.mean() > 128
+
+
+def test_get_state_set_state_continues_bit_for_bit_across_resets():
+    import pickle
+
+    actions = np.random.default_rng(2).uniform(-1, 1, size=(600, 2)).astype(np.float32)
+    env = BallOnPlateEnv(**TURBULENT)
+    env.reset(seed=9)
+    for a in actions[:200]:
+        if env.step(a)[2]:
+            env.reset()
+    saved = pickle.dumps(env.get_state())
+    tail = rollout_from(env, actions[200:])
+    other = BallOnPlateEnv(**TURBULENT)
+    other.reset(seed=123)
+    other.set_state(pickle.loads(saved))
+    again = rollout_from(other, actions[200:])
+    assert any(t[-1] for t in tail), "the test should cross an episode reset"
+    for x, y in zip(tail, again):
+        np.testing.assert_array_equal(x[0], y[0])
+
+
+def rollout_from(env, actions):
+    out = []
+    for a in actions:
+        obs, r, term, _, _ = env.step(a)
+        out.append((obs, term))
+        if term:
+            obs, _ = env.reset()
+            out.append((obs, False))
+    return out

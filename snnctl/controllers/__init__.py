@@ -5,5 +5,6 @@ Baselines (PPO, PD, LQR) live in the top-level ``baselines`` package and impleme
 """
 
 from .base import Controller, RegionPolicyController, as_batch
+from .snn import BDMSNNController  # noqa: F401  (the spiking controller, issue 3)
 
 __all__ = ["Controller", "RegionPolicyController", "as_batch"]

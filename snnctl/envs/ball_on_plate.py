@@ -248,6 +248,16 @@ class BallOnPlateEnv(gym.Env):
         self._needs_reset = False
         return self.batch.observation()[0], self._info(np.zeros((1, 2)))
 
+    def get_state(self) -> Dict[str, Any]:
+        """Everything needed to continue this env bit for bit (picklable)."""
+        return {"batch": self.batch, "needs_reset": self._needs_reset}
+
+    def set_state(self, state: Dict[str, Any]) -> None:
+        """Restore :meth:`get_state`; the env's ``np_random`` becomes the plate's stream."""
+        self.batch = state["batch"]
+        self._needs_reset = state["needs_reset"]
+        self._np_random = self.batch.noise.generators[0]
+
     def _info(self, axis_reward: np.ndarray) -> Dict[str, Any]:
         info = {k: v[0] for k, v in self.batch.info().items()}
         info["axis_reward"] = axis_reward[0]

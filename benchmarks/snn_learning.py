@@ -1,0 +1,138 @@
+"""Learning figures of the BDM-SNN (issue 3, "What it must achieve"): prints them.
+
+Each seed is one plate of a vector env (plate i of a run with seed s is the single env reset
+with seed s + i), learning online from fresh weights for ``--steps`` steps with random starts
+in the far regions (``init_pos_min_m=0.05``). Per condition and rule it prints the fraction of
+seeds that reach the target (time to target as in ``shared/spec/metrics.md``: inside the
+target and staying for ``hold_s``) and the median / quartiles over seeds of the time in
+target over the last half of the run.
+
+    python benchmarks/snn_learning.py                 # 100 seeds x 5000 steps, all conditions
+    python benchmarks/snn_learning.py --seeds 10 --steps 2000 --conditions default
+    python benchmarks/snn_learning.py --set learning_rate=0.05 --set explore_std=0.2
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from typing import Dict, List
+
+import numpy as np
+import torch
+
+from snnctl.controllers.snn import BDMSNNController
+from snnctl.envs import BallOnPlateVectorEnv
+from snnctl.evaluation.metrics import in_target_mask, time_in_target_frac, time_to_target_s
+from snnctl.io import atomic_write_json
+from snnctl.snn import BDMSNNConfig
+
+HOLD_S = 1.0
+"""Hold time of the time-to-target metric (metrics.md default)."""
+INIT_POS_MIN_M = 0.05
+"""Random starts in the far regions (|e| >= 0.05 m per axis)."""
+
+CONDITIONS: Dict[str, Dict] = {
+    "default": dict(env={}, snn={}),
+    "turbulence": dict(env=dict(turbulence_rate_hz=0.5, turbulence_std_m_s=0.05), snn={}),
+    "frictionless10": dict(env=dict(rolling_resistance=0.0, viscous_friction=0.0,
+                                    observer="kalman"), snn=dict(state_space=10)),
+    "frictionless9": dict(env=dict(rolling_resistance=0.0, viscous_friction=0.0,
+                                   observer="kalman"), snn=dict(state_space=9)),
+}
+
+
+def _parse_value(text: str):
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    if text in ("true", "false", "True", "False"):
+        return text.lower() == "true"
+    return text
+
+
+def run_condition(cond: str, rule: str, seeds: int, steps: int, seed0: int,
+                  overrides: Dict) -> Dict:
+    """Learn on ``seeds`` plates at once; returns the figures and the settings."""
+    spec = CONDITIONS[cond]
+    env = BallOnPlateVectorEnv(num_envs=seeds, max_episode_steps=steps,
+                               init_pos_min_m=INIT_POS_MIN_M, **spec["env"])
+    cfg = BDMSNNConfig().replace(rule=rule, **spec["snn"], **overrides)
+    ctl = BDMSNNController(env.params, env.decision, cfg, seed=seed0)
+    ctl.reset(seeds)
+    obs, info = env.reset(seed=seed0)
+    target = np.asarray(env.params.target_m)
+    inside = np.zeros((steps, seeds), dtype=bool)
+    t_s = np.arange(steps) * env.params.control_period_s
+    silent = 0
+    dec_steps = 0.0
+    t0 = time.perf_counter()
+    for k in range(steps):
+        action = ctl.predict(obs)
+        silent += int(ctl.silent_decisions().sum())
+        dec_steps += float(ctl.last_decision_steps().mean())
+        obs, _, term, trunc, info = env.step(action)
+        ctl.observe(info["axis_reward"], info, term)
+        inside[k] = in_target_mask(info["pos_m"] - target, ctl.decision.d_target_m)
+    wall = time.perf_counter() - t0
+    fs = 1.0 / env.params.control_period_s
+    reach = [time_to_target_s(inside[:, i], t_s, HOLD_S, fs) for i in range(seeds)]
+    hold = np.array([time_in_target_frac(inside[steps // 2:, i]) for i in range(seeds)])
+    reached = np.array([r is not None for r in reach])
+    return {
+        "condition": cond, "rule": rule, "seeds": seeds, "steps": steps, "seed0": seed0,
+        "reach_frac": float(reached.mean()),
+        "median_time_to_target_s": (float(np.median([r for r in reach if r is not None]))
+                                    if reached.any() else None),
+        "hold_median": float(np.median(hold)),
+        "hold_q25": float(np.quantile(hold, 0.25)), "hold_q75": float(np.quantile(hold, 0.75)),
+        "silent_decisions": silent, "mean_network_steps": dec_steps / steps,
+        "wall_s": wall, "env": spec["env"], "config": dataclasses.asdict(cfg),
+        "decision": dataclasses.asdict(ctl.decision),
+    }
+
+
+def main(argv: List[str] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=100, help="plates (seeds) per condition")
+    ap.add_argument("--steps", type=int, default=5000, help="control steps per run")
+    ap.add_argument("--seed0", type=int, default=0, help="first seed")
+    ap.add_argument("--conditions", default=",".join(CONDITIONS),
+                    help=f"comma-separated subset of {list(CONDITIONS)}")
+    ap.add_argument("--rules", default="snnctl,braincog", help="comma-separated rules")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a BDMSNNConfig field (repeatable)")
+    ap.add_argument("--out", default=None, help="write the figures as JSON here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    overrides = {}
+    for item in args.set:
+        key, _, val = item.partition("=")
+        if key not in BDMSNNConfig.__dataclass_fields__:
+            ap.error(f"--set {item!r}: unknown BDMSNNConfig field {key!r}")
+        overrides[key] = _parse_value(val)
+    results = []
+    print(f"{'condition':<15} {'rule':<9} {'seeds':>5} {'steps':>5} {'reach':>6} "
+          f"{'hold med':>8} {'q25':>6} {'q75':>6} {'net steps':>9} {'silent':>6} {'wall s':>7}")
+    for cond in args.conditions.split(","):
+        if cond not in CONDITIONS:
+            ap.error(f"unknown condition {cond!r}; allowed: {list(CONDITIONS)}")
+        for rule in args.rules.split(","):
+            res = run_condition(cond, rule, args.seeds, args.steps, args.seed0, overrides)
+            results.append(res)
+            print(f"{cond:<15} {rule:<9} {res['seeds']:>5} {res['steps']:>5} "
+                  f"{res['reach_frac']:>6.2f} {res['hold_median']:>8.3f} {res['hold_q25']:>6.3f} "
+                  f"{res['hold_q75']:>6.3f} {res['mean_network_steps']:>9.2f} "
+                  f"{res['silent_decisions']:>6d} {res['wall_s']:>7.1f}", flush=True)
+    if args.out:
+        atomic_write_json(args.out, {"overrides": overrides, "results": results})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

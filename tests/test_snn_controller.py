@@ -1,0 +1,127 @@
+"""BDMSNNController: protocol, encoding/decoding, checkpoints, diagnostics, closed loop."""
+
+import copy
+
+import numpy as np
+import pytest
+
+from snnctl.controllers.base import Controller
+from snnctl.controllers.snn import BDMSNNController
+from snnctl.envs import BallOnPlateEnv, BallOnPlateVectorEnv, DecisionParams, PlantParams
+from snnctl.envs import decision as dp
+from snnctl.evaluation.metrics import time_to_target_s
+from snnctl.snn import BDMSNNConfig
+
+
+def _ctl(batch=1, seed=0, **cfg):
+    c = BDMSNNController(PlantParams(), DecisionParams(), BDMSNNConfig(**cfg), seed=seed)
+    c.reset(batch)
+    return c
+
+
+def test_implements_the_protocol_and_decodes_per_region():
+    c = _ctl(batch=3)
+    assert isinstance(c, Controller) and c.name == "bdm_snn"
+    obs = np.array([[0.07, -0.02, 0.0, 0.0], [0.0, 0.0, 0.1, -0.1], [-0.09, 0.03, 0.2, 0.0]],
+                   dtype=np.float32)
+    a = c.predict(obs)
+    assert a.shape == (3, 2) and np.all(np.abs(a) <= 1)
+    state = c.states(obs)
+    mags = np.abs(dp.decode_action(np.zeros_like(state), state, c.decision))
+    assert np.allclose(np.abs(a), mags / c.plant.max_tilt_rad)
+    c.observe(np.ones((3, 2)), {"t_s": np.full(3, 0.02)}, np.zeros(3, bool))
+    assert c.last_decision_steps().shape == (3, 2)
+    assert np.all(c.last_decision_steps() >= 1)
+
+
+def test_ten_state_variant_has_ten_dlpfc_neurons():
+    c = _ctl(state_space=10)
+    assert c.decision.state_space == 10 and c.network.ns == 10
+    assert c.weights()["StrD1"].shape == (1, 2, 10, 2)
+
+
+def test_diagnostics_shapes():
+    c = _ctl(batch=2)
+    c.predict(np.zeros((2, 4)))
+    w = c.weights()
+    assert set(w) == {"StrD1", "StrD2"} and w["StrD1"].shape == (2, 2, 9, 2)
+    r = c.last_raster()
+    assert set(r) == {"DLPFC", "StrD1", "StrD2", "STN", "GPe", "GPi", "Th", "PM"}
+    T = int(c.last_decision_steps()[0, 0])
+    assert r["PM"].shape == (T, 2) and r["PM"].dtype == bool and r["StrD1"].shape == (T, 18)
+    assert r["DLPFC"][:, 4].all()                        # the target state's neuron fires
+
+
+def test_learning_comes_from_the_reward_and_reset_steps_teach_nothing():
+    c = _ctl()
+    obs = np.array([[0.07, 0.07, 0.0, 0.0]])
+    w0 = c.weights()["StrD1"].copy()
+    c.predict(obs)
+    c.observe(np.array([[-1.0, -1.0]]), {"t_s": np.array([0.0])}, np.array([False]))
+    assert np.array_equal(c.weights()["StrD1"], w0)     # t_s = 0: an autoreset observation
+    c.predict(obs)
+    c.observe(np.array([[-1.0, -1.0]]), {"t_s": np.array([0.02])}, np.array([False]))
+    assert not np.array_equal(c.weights()["StrD1"], w0)
+
+
+def _drive(ctl, env, obs, n):
+    acts = []
+    for _ in range(n):
+        a = ctl.predict(obs)
+        acts.append(a)
+        obs, _, term, trunc, info = env.step(a)
+        ctl.observe(info["axis_reward"], info, term)
+    return obs, np.array(acts)
+
+
+def test_save_load_mid_run_continues_bit_for_bit(tmp_path):
+    env = BallOnPlateVectorEnv(num_envs=3, init_pos_min_m=0.05)
+    c = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=7)
+    c.reset(3)
+    obs, _ = env.reset(seed=3)
+    obs, _ = _drive(c, env, obs, 40)
+    path = c.save(tmp_path / "ckpt.pt")
+    env_copy = copy.deepcopy(env)
+    _, acts_a = _drive(c, env, obs, 40)
+    restored = BDMSNNController.load(path)
+    _, acts_b = _drive(restored, env_copy, obs, 40)
+    assert np.array_equal(acts_a, acts_b)
+    for k in ("StrD1", "StrD2"):
+        assert np.array_equal(c.weights()[k], restored.weights()[k])
+    assert restored.config == c.config
+
+
+def test_same_seed_same_run():
+    runs = []
+    for _ in range(2):
+        env = BallOnPlateVectorEnv(num_envs=2, init_pos_min_m=0.05)
+        c = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=1)
+        c.reset(2)
+        obs, _ = env.reset(seed=1)
+        runs.append(_drive(c, env, obs, 30)[1])
+    assert np.array_equal(runs[0], runs[1])
+
+
+def test_batch_change_makes_fresh_networks_and_wrong_batch_raises():
+    c = _ctl(batch=2)
+    with pytest.raises(ValueError, match="plates"):
+        c.predict(np.zeros((3, 4)))
+    c.reset(3)
+    assert c.predict(np.zeros((3, 4))).shape == (3, 2)
+
+
+def test_closed_loop_reaches_the_target():
+    env = BallOnPlateEnv(init_pos_min_m=0.05)
+    c = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=0)
+    c.reset(1)
+    obs, info = env.reset(seed=0)
+    inside, t = [], []
+    for k in range(900):                 # seed 0 holds the target from t = 11.9 s (step 593)
+        a = c.predict(obs[None])[0]
+        obs, _, term, trunc, info = env.step(a)
+        c.observe(info["axis_reward"][None], {"t_s": np.array([info["t_s"]])}, np.array([term]))
+        inside.append(bool(info["in_target"]))
+        t.append(float(info["t_s"]))
+        if term:
+            obs, info = env.reset()
+    assert time_to_target_s(np.array(inside), np.array(t), 1.0, 50.0) is not None
