@@ -51,30 +51,6 @@ class ModeSchema:
     name: str = "sim"
 
 
-@dataclasses.dataclass
-class RunSchema:
-    """Top-level keys (see ``conf/config.yaml`` for their documentation)."""
-
-    seed: int = 0
-    steps: int = 5000
-    checkpoint: Optional[str] = None
-    resume: Optional[str] = None
-    ppo_cache_dir: Optional[str] = None
-    checkpoint_every: int = 1000
-    tb_every: int = 500
-    tb_scalar_every: int = 10
-    log_every: int = 500
-    progress: str = "auto"
-    plots: bool = True
-    mode: ModeSchema = dataclasses.field(default_factory=ModeSchema)
-    plant: Any = None
-    task: Any = None
-    controller: Any = None
-    eval: Any = None
-    serial: Any = None
-    ppo: Any = None
-
-
 def _load(module: str, name: str):
     return getattr(importlib.import_module(module), name)
 
@@ -123,12 +99,30 @@ def schema_of(cls: type, name: str, exclude: Tuple[str, ...] = (),
     return dataclasses.make_dataclass(name, fields)
 
 
+RUN_NODES = ("mode", "plant", "task", "controller", "controller_config", "metrics", "serial",
+             "ppo", "config_text")
+"""``RunSpec`` fields that are config nodes (or derived), not top-level keys."""
+
+
+def run_schema() -> type:
+    """Top-level keys: ``RunSpec``'s scalar fields (documented there and in
+    ``conf/config.yaml``), ``resume``, and one node per config group."""
+    from .runner import RunSpec
+
+    base = schema_of(RunSpec, "RunScalars", exclude=RUN_NODES)
+    nodes = [("resume", Optional[str], dataclasses.field(default=None)),
+             ("mode", ModeSchema, dataclasses.field(default_factory=ModeSchema))]
+    nodes += [(name, Any, dataclasses.field(default=None))
+              for name in ("plant", "task", "controller", "eval", "serial", "ppo")]
+    return dataclasses.make_dataclass("RunSchema", nodes, bases=(base,))
+
+
 def register_schemas() -> None:
     """Register the generated schemas in Hydra's ConfigStore."""
     from hydra.core.config_store import ConfigStore
 
     cs = ConfigStore.instance()
-    cs.store(name="run_schema", node=RunSchema)
+    cs.store(name="run_schema", node=run_schema())
     for group, (module, cls_name, exclude) in NODES.items():
         try:
             cls = _load(module, cls_name)

@@ -496,11 +496,21 @@ def control_summary(rec: RunRecord, control_period_s: float) -> Dict[str, Any]:
 
 # --- command line -----------------------------------------------------------------------------
 def _load_snn(path: str):
-    try:
-        from ..controllers.snn import BDMSNNController  # type: ignore[attr-defined]
-    except ImportError as err:
-        raise SystemExit(f"snnctl.controllers.snn.BDMSNNController is not available ({err}); "
-                         "the calibration needs the spiking controller") from err
+    """The trained controller of ``path``: a run folder / ``checkpoint.pt`` of an ``snnctl``
+    run (``controller=bdm_snn``), or a file written by ``BDMSNNController.save``."""
+    from ..controllers.snn import BDMSNNController
+    from ..runner import CHECKPOINT_FILE, load_checkpoint
+
+    p = Path(path)
+    if p.is_dir() or p.name == CHECKPOINT_FILE:
+        state = load_checkpoint(p)
+        spec = state["spec"]
+        if spec.controller != "bdm_snn":
+            raise SystemExit(f"{path}: the run's controller is {spec.controller!r}; the "
+                             "calibration needs a bdm_snn run")
+        ctrl = BDMSNNController(spec.plant, spec.task, spec.controller_config, seed=spec.seed)
+        ctrl.load_state_dict(state["controller"])
+        return ctrl
     return BDMSNNController.load(path)
 
 
