@@ -3,13 +3,17 @@
 * latency: one decision for one plate (both axes, R-STDP update included: ``predict`` +
   ``observe``), p50 / p99 / max in microseconds;
 * throughput: axis-decisions per second (learning included) at 1, 64, 1024, 4096 plates;
-* peak memory: the process's peak resident set size after each batch size.
+* peak memory: the process's peak resident set size after each batch size;
+* every figure for the fast path (the default, ``BDMSNNConfig.fast_path=True``) and for the
+  plain step-by-step reference (``fast_path=False``) in the same process, and their ratio, so
+  that the speed-up does not depend on how loaded the machine is;
+* a check that both paths made the same decisions on the timed sequence.
 
 Observations and rewards come from a pre-recorded run of the simulated plate, so only the
 controller is timed.
 
     python benchmarks/bench_snn.py
-    python benchmarks/bench_snn.py --batches 1,64 --latency-n 500
+    python benchmarks/bench_snn.py --batches 1,64 --latency-n 500 --threads 2
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import argparse
 import resource
 import sys
 import time
-from typing import List
+from typing import List, Tuple
 
 import numpy as np
 import torch
@@ -29,6 +33,10 @@ from snnctl.snn import BDMSNNConfig
 
 RECORD_STEPS = 200
 """Steps of the recorded run the timed loops cycle through."""
+WARMUP_CALLS = 3
+"""Untimed predict+observe calls before each throughput point."""
+PATHS = (("fast", True), ("reference", False))
+"""(label, BDMSNNConfig.fast_path) of the two implementations timed."""
 
 
 def record(batch: int, steps: int, seed: int = 0):
@@ -47,20 +55,43 @@ def record(batch: int, steps: int, seed: int = 0):
     return env, out
 
 
-def timed_loop(ctl, data, n: int) -> np.ndarray:
-    """Wall time (s) of each of ``n`` predict+observe calls."""
+def timed_loop(ctl, data, n: int, actions: List[np.ndarray] = None) -> np.ndarray:
+    """Wall time (s) of each of ``n`` predict+observe calls (actions appended if a list)."""
     times = np.empty(n)
     for i in range(n):
         obs, r, info, term = data[i % len(data)]
         t0 = time.perf_counter()
-        ctl.predict(obs)
+        a = ctl.predict(obs)
         ctl.observe(r, info, term)
         times[i] = time.perf_counter() - t0
+        if actions is not None:
+            actions.append(a)
     return times
 
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def controller(env, batch: int, fast: bool) -> BDMSNNController:
+    ctl = BDMSNNController(env.params, env.decision, BDMSNNConfig(fast_path=fast), seed=1)
+    ctl.reset(batch)
+    return ctl
+
+
+def throughput(env, data, batch: int, fast: bool, seconds: float
+               ) -> Tuple[float, float, float, List[np.ndarray]]:
+    """(axis-decisions/s, us per call, mean network steps, actions) over ~``seconds``."""
+    ctl = controller(env, batch, fast)
+    acts: List[np.ndarray] = []
+    timed_loop(ctl, data, WARMUP_CALLS, acts)
+    n, total, steps = 0, 0.0, 0.0
+    while total < seconds:
+        i = (WARMUP_CALLS + n) % len(data)
+        total += float(timed_loop(ctl, data[i:i + 1], 1, acts).sum())
+        steps += float(ctl.last_decision_steps().mean())
+        n += 1
+    return 2 * batch * n / total, total / n * 1e6, steps / n, acts
 
 
 def main(argv: List[str] = None) -> int:
@@ -73,27 +104,32 @@ def main(argv: List[str] = None) -> int:
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
     env, data = record(1, RECORD_STEPS)
-    ctl = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=1)
-    ctl.reset(1)
-    timed_loop(ctl, data, 200)
-    lat = timed_loop(ctl, data, args.latency_n) * 1e6
-    print(f"latency, 1 plate (2 axis-decisions, learning included): p50 {np.median(lat):.0f} us, "
-          f"p99 {np.percentile(lat, 99):.0f} us, max {lat.max():.0f} us "
-          f"(n={args.latency_n})")
-    print(f"{'plates':>7} {'axis-dec/s':>12} {'us/call':>9} {'net steps':>9} {'peak RSS MB':>11}")
+    p50 = {}
+    for label, fast in PATHS:
+        ctl = controller(env, 1, fast)
+        timed_loop(ctl, data, 200)
+        lat = timed_loop(ctl, data, args.latency_n) * 1e6
+        p50[label] = float(np.median(lat))
+        print(f"latency {label:>9}, 1 plate (2 axis-decisions, learning included): "
+              f"p50 {np.median(lat):.0f} us, p99 {np.percentile(lat, 99):.0f} us, "
+              f"max {lat.max():.0f} us (n={args.latency_n})", flush=True)
+    print(f"latency p50 ratio reference/fast: {p50['reference'] / p50['fast']:.1f}x")
+    print(f"{'plates':>7} {'path':>9} {'axis-dec/s':>12} {'us/call':>10} {'net steps':>9} "
+          f"{'peak RSS MB':>11} {'speed-up':>8} {'same actions':>12}")
     for b in (int(x) for x in args.batches.split(",")):
         env, data = record(b, 20)
-        ctl = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=1)
-        ctl.reset(b)
-        timed_loop(ctl, data, 3)
-        n, total, steps = 0, 0.0, 0.0
-        while total < args.seconds:
-            total += float(timed_loop(ctl, data[n % len(data):], 1).sum())
-            steps += float(ctl.last_decision_steps().mean())
-            n += 1
-        rate = 2 * b * n / total
-        print(f"{b:>7} {rate:>12.0f} {total / n * 1e6:>9.0f} {steps / n:>9.2f} "
-              f"{peak_rss_mb():>11.0f}", flush=True)
+        res = {}
+        for label, fast in PATHS:
+            res[label] = throughput(env, data, b, fast, args.seconds)
+        n = min(len(res["fast"][3]), len(res["reference"][3]))
+        same = all(np.array_equal(x, y) for x, y in zip(res["fast"][3][:n],
+                                                         res["reference"][3][:n]))
+        for label, _ in PATHS:
+            rate, us, steps, _ = res[label]
+            extra = (f"{rate / res['reference'][0]:>7.1f}x {str(same) + f' ({n})':>12}"
+                     if label == "fast" else "")
+            print(f"{b:>7} {label:>9} {rate:>12.0f} {us:>10.0f} {steps:>9.2f} "
+                  f"{peak_rss_mb():>11.0f} {extra}", flush=True)
     return 0
 
 

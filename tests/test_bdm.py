@@ -139,3 +139,57 @@ def test_config_validation_names_the_field():
         BDMSNNConfig(max_steps=0)
     with pytest.raises(ValueError, match="w_d1_init"):
         BDMSNNConfig(w_d1_init=0.9)
+
+
+def _run_pair(cfg_kw, B, n, seed=0):
+    """The same decisions and rewards through the fast path and the reference path."""
+    runs = []
+    for fast in (True, False):
+        cfg = BDMSNNConfig(fast_path=fast, **cfg_kw)
+        net = BDMSNN(cfg, 9, 2, batch=B, seeds=range(50, 50 + B))
+        rule = make_rule(net)
+        g = torch.Generator().manual_seed(seed)
+        outs = []
+        for _ in range(n):
+            st = torch.randint(0, 9, (B,), generator=g)
+            r = torch.randn(B, generator=g, dtype=net.dtype)
+            outs.append(net(st))
+            rule.reward(r)
+        runs.append((net, rule, outs))
+    return runs
+
+
+@pytest.mark.parametrize("cfg_kw, B, n", [
+    ({}, 2, 150),
+    ({"dtype": "float64"}, 3, 60),
+    ({"rule": "braincog"}, 4, 60),
+    ({"readout": "count"}, 4, 40),
+    ({"feedback_steps": 3, "max_steps": 12}, 4, 60),
+    ({"feedback_steps": 0, "v_floor": float("-inf")}, 4, 20),
+    ({}, 130, 10),                      # large batch (>= FAST_COMPACT_MIN_BATCH): compacting
+])
+def test_fast_path_equals_reference_path(cfg_kw, B, n):
+    (fnet, frule, fouts), (rnet, rrule, routs) = _run_pair(cfg_kw, B, n)
+    for f, r in zip(fouts, routs):
+        assert torch.equal(f.action, r.action) and torch.equal(f.steps, r.steps)
+        assert torch.equal(f.silent, r.silent) and f.raster.shape == r.raster.shape
+        valid = (torch.arange(f.raster.shape[0])[:, None] < f.steps[None, :])[..., None]
+        assert torch.equal(f.raster * valid, r.raster * valid)     # every step a network ran
+    tol = 1e-12 if fnet.dtype == torch.float64 else 1e-5           # summation order only
+    for name in fnet.plastic:
+        assert torch.allclose(fnet.plastic[name].weight, rnet.plastic[name].weight,
+                              rtol=0, atol=tol)
+    assert torch.allclose(frule.elig, rrule.elig, rtol=0, atol=tol)
+    assert torch.equal(fnet.visits, rnet.visits) and torch.equal(fnet.noise_pos, rnet.noise_pos)
+
+
+def test_fast_path_is_used_by_default_and_raster_is_exact_at_small_batch():
+    net = BDMSNN(BDMSNNConfig(), 9, 2, batch=2)
+    rule = make_rule(net)
+    assert net._dlpfc_trains() is not None and rule._active_synapses() is not None
+    assert rule._active_synapses().shape == (9, 4)     # D1 and D2 synapses of each state
+    ref = BDMSNN(BDMSNNConfig(fast_path=False), 9, 2, batch=2)
+    for s in range(9):
+        st = torch.tensor([s, 8 - s])
+        a, b = net(st), ref(st)
+        assert torch.equal(a.raster, b.raster) and torch.equal(net.neurons.v, ref.neurons.v)

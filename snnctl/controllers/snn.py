@@ -128,10 +128,18 @@ class BDMSNNController:
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore :meth:`state_dict` (the config must match this controller's)."""
-        if dict(state["config"]) != dataclasses.asdict(self.config):
-            raise ValueError("state_dict config differs from this controller's config; "
-                             "build the controller with BDMSNNController.load(path) instead")
+        """Restore :meth:`state_dict`. Every config field the state recorded must equal this
+        controller's; a field added since (absent from the state) must hold its default."""
+        saved = dict(state["config"])
+        current = dataclasses.asdict(self.config)
+        defaults = dataclasses.asdict(BDMSNNConfig())
+        differ = sorted(k for k in current
+                        if current[k] != saved.get(k, defaults[k]))
+        unknown = sorted(set(saved) - set(current))
+        if differ or unknown:
+            raise ValueError(f"state_dict config differs from this controller's config in "
+                             f"{differ + unknown}; build the controller with "
+                             f"BDMSNNController.load(path) (or the run's own config) instead")
         plates = int(state["n_plates"])
         self.seed = int(state["seed"])
         self.n_plates = plates
@@ -153,7 +161,8 @@ class BDMSNNController:
         st = blob["state"]
         plant = PlantParams(**blob["plant"])
         decision = dp.DecisionParams(**st["decision"])
-        config = BDMSNNConfig(**st["config"])
+        known = {f.name for f in dataclasses.fields(BDMSNNConfig)}
+        config = BDMSNNConfig(**{k: v for k, v in st["config"].items() if k in known})
         ctl = cls(plant, decision, config, seed=int(st["seed"]))
         ctl.load_state_dict(st)
         return ctl

@@ -28,6 +28,16 @@ Each decision starts from rest (every membrane, spike and delayed output cleared
   ``explore_std / sqrt(1 + visits/explore_half_visits)`` (visits counted per network and
   state), so exploration decays as each state is learned. Off when ``explore`` is False.
 
+Speed (``config.fast_path``, default on; off runs the plain step-by-step reference
+:meth:`BDMSNN._run_reference`). DLPFC has no inputs, so its spike train is the same for every
+network, state and decision and is computed once; the plastic DLPFC->striatum current is then
+one (B, N) tensor per decision, currents and noise are prepared for many steps at once, and
+the stop is looked for lazily (small batches) or finished networks are dropped from the
+running batch (large batches). The spikes of every step a network runs, the decisions, steps
+and visits are bit-identical to the reference; the rule's eligibility (and so the weights)
+equal it up to floating-point summation order. On the large-batch path a network is not
+simulated after its own ``steps`` (its raster entries there stay 0; nothing reads them).
+
 Randomness is per network, so that B networks in one call equal B single calls: a fixed
 table of ``NOISE_TABLE_SIZE`` standard normals (seed ``NOISE_TABLE_SEED``) is read by each
 network from its own position (``noise_pos``, a buffer: start drawn from the network's seed,
@@ -45,7 +55,7 @@ import torch
 from torch import nn
 
 from .config import BDMSNNConfig
-from .lif import LIF, LIFState, lif_step
+from .lif import LIF, LIFState, lif_step, lif_step_
 from .projections import EXCITATORY, INHIBITORY, PlasticProjection, Projection, make_mask
 
 NOISE_TABLE_SIZE = 1 << 22
@@ -56,6 +66,19 @@ TIE_BREAK_SCALE = 0.5
 """Uniform tie-break added to PM spike indicators/counts (< 1, so it only orders ties)."""
 NOISE_CHUNK_STEPS = 8
 """Steps of noise current prepared at once (fewer tensor operations per step)."""
+FAST_COMPACT_MIN_BATCH = 128
+"""Fast path: from this many networks on, a decision runs in place on a shrinking batch
+(networks whose decision is over are dropped); smaller batches run the lazy-stop loop."""
+FAST_COMPACT_FRACTION = 0.25
+"""Fast path: the running batch is compacted once this fraction of it has finished."""
+FAST_STOP_HISTORY = 8
+"""Fast path (small batches): the stop is first looked for on the shortest of this many
+recent decisions (checking costs fewer operations than a step run in vain)."""
+FAST_RASTER_MIN_STEPS = 8
+"""Fast path: steps the raster is first allocated for (it grows as needed)."""
+FAST_CHUNK_ELEMENTS = 1 << 18
+"""Fast path: currents of at most this many (step, network, neuron) elements are prepared at
+once (the whole horizon for small batches, a few steps for large ones)."""
 SEED_MIX = 0x9E3779B1
 """Odd 32-bit constant that spreads network seeds over the noise table."""
 
@@ -142,7 +165,8 @@ class Decision(NamedTuple):
     state: torch.Tensor
     """(B,) int64 the input state."""
     raster: torch.Tensor
-    """(T, B, N) spikes (0/1, network dtype) of every neuron on the steps that were run."""
+    """(T, B, N) spikes (0/1, network dtype) of every neuron on the steps that were run
+    (entries of network b at steps >= ``steps[b]`` may be 0 on the large-batch fast path)."""
 
 
 def _mix_seed(seed: torch.Tensor) -> torch.Tensor:
@@ -227,6 +251,13 @@ class BDMSNN(nn.Module):
         self._w_cache: Optional[torch.Tensor] = None
         self._w_tensors: Optional[List[torch.Tensor]] = None
         self._w_key: Tuple = ()
+        self._ar_cache: Optional[torch.Tensor] = None
+        self._trains: Optional[Tuple[List[bool], torch.Tensor]] = None
+        self._trains_key: Tuple = ()
+        self._alloc_hint = 0          # fast path: steps of the last decision (raster size)
+        self._recent_stops: Tuple[int, ...] = ()
+        self._stop_hint = 0     # fast path: step count of the last decision (no effect
+        #                               on results, only on when the stop is first looked for)
         self.register_buffer("visits", torch.zeros(0))
         self.register_buffer("noise_pos", torch.zeros(0, dtype=torch.int64))
         self.register_buffer("seeds", torch.zeros(0, dtype=torch.int64))
@@ -286,6 +317,7 @@ class BDMSNN(nn.Module):
 
     def _apply(self, fn, *args, **kwargs):
         self._w_cache, self._w_tensors = None, None      # .to() / .double() make new tensors
+        self._ar_cache, self._trains, self._trains_key = None, None, ()
         return super()._apply(fn, *args, **kwargs)
 
     def fixed_weights(self) -> torch.Tensor:
@@ -308,6 +340,47 @@ class BDMSNN(nn.Module):
         return raster[..., self.slices[name]]
 
     # ------------------------------------------------------------------------------------
+    def _arange(self, n: int) -> torch.Tensor:
+        """0..n-1 (int64) as a slice of one cached tensor."""
+        ar = self._ar_cache
+        if ar is None or ar.numel() < n or ar.device != self.bias.device:
+            ar = torch.arange(max(n, 64), device=self.bias.device)
+            self._ar_cache = ar
+        return ar[:n]
+
+    def _dlpfc_trains(self) -> Optional[Tuple[List[bool], torch.Tensor]]:
+        """The DLPFC spike train of the input neuron over the horizon, or None if the fast
+        path does not apply.
+
+        No projection targets DLPFC and it has no bias, so its neuron of the current state
+        sees the constant current ``input_current`` and every other DLPFC neuron sees 0: the
+        train is the same for every network, state and decision. It is computed once with
+        :func:`lif_step` (so it is bit-identical to stepping the neuron in the network).
+        Returns (train as Python bools, (1, T) tensor of 0/1)."""
+        T = self.horizon
+        key = (T, self.dtype, str(self.bias.device), self.config.input_current)
+        if self._trains_key == key:
+            return self._trains
+        sl = self.slices["DLPFC"]
+        W = self.fixed_weights()
+        ok = bool(torch.all(W[:, sl] == 0)) and bool(torch.all(self.bias[sl] == 0))
+        if not ok:
+            self._trains, self._trains_key = None, key
+            return None
+        v = LIFState(torch.zeros(1, 2, dtype=self.dtype, device=self.bias.device))
+        cur = torch.tensor([[float(self.config.input_current), 0.0]], dtype=self.dtype,
+                           device=self.bias.device)
+        on: List[bool] = []
+        for _ in range(T):
+            v, spk = lif_step(v, cur, self.neurons.params)
+            if bool(spk[0, 1]):            # an undriven DLPFC neuron that fires: not handled
+                self._trains, self._trains_key = None, key
+                return None
+            on.append(bool(spk[0, 0]))
+        self._trains = (on, torch.tensor(on, dtype=self.dtype, device=self.bias.device))
+        self._trains_key = key
+        return self._trains
+
     @torch.no_grad()
     def forward(self, state: torch.Tensor) -> Decision:
         """One decision of every network for its (B,) int64 input state."""
@@ -316,74 +389,44 @@ class BDMSNN(nn.Module):
         state = torch.as_tensor(state, dtype=torch.int64, device=self.bias.device)
         if state.shape != (B,):
             raise ValueError(f"state must have shape ({B},); got {tuple(state.shape)}")
-        if bool(((state < 0) | (state >= self.ns)).any()):
+        lo, hi = torch.aminmax(state)
+        if int(lo) < 0 or int(hi) >= self.ns:
             raise ValueError(f"state values must be in [0, {self.ns}); got {state.tolist()}")
-        rows = torch.arange(B, device=state.device)
-        W = self.fixed_weights()
-        d1 = self.plastic["DLPFC_StrD1"]
-        d2 = self.plastic["DLPFC_StrD2"]
+        rows = self._arange(B)
         sl_dl, sl_d1 = self.slices["DLPFC"], self.slices["StrD1"]
-        sl_d2, sl_pm = self.slices["StrD2"], self.slices["PM"]
         I_const = self.bias.expand(B, -1).clone()
         I_const[rows, sl_dl.start + state] += c.input_current
         # Exploration noise into the current state's StrD1 neurons.
         explore = self.explore and c.explore_std > 0
-        if explore:
-            vis = self.visits[rows, state]
-            sigma = (c.explore_std / torch.sqrt(1.0 + vis / c.explore_half_visits))[:, None, None]
-            noise_cols = (sl_d1.start + state[:, None] * na
-                          + torch.arange(na, device=state.device)[None, :])
-            table = noise_table(self.dtype, self.bias.device)
-        self.visits[rows, state] += 1
         pos = self.noise_pos
         T = self.horizon
-        first_spike = c.readout == "first_spike"
-        lif_p = self.neurons.params
-        v = LIFState(torch.zeros(B, self.n_neurons, dtype=self.dtype, device=state.device))
-        s = torch.zeros(B, self.n_neurons, dtype=self.dtype, device=state.device)
-        spikes: List[torch.Tensor] = []
-        decided = torch.zeros(B, dtype=torch.bool, device=state.device)
-        stop_at = T
-        chunk: List[torch.Tensor] = []
-        for t in range(T):
-            k = t % NOISE_CHUNK_STEPS
-            if k == 0:
-                n = min(NOISE_CHUNK_STEPS, T - t)
-                if explore:
-                    idx = (pos[:, None] + (t * na + torch.arange(n * na, device=pos.device))
-                           [None, :]) % NOISE_TABLE_SIZE
-                    noise = table[idx].view(B, n, na).transpose(0, 1) * sigma.transpose(0, 1)
-                    ext = I_const.expand(n, B, -1).clone()
-                    ext.scatter_add_(2, noise_cols.expand(n, B, na), noise)
-                    chunk = list(ext.unbind(0))
-                else:
-                    chunk = [I_const] * n
-            cur = torch.addmm(chunk[k], s, W)
-            pre = s[:, sl_dl]
-            cur[:, sl_d1].add_(d1(pre))
-            cur[:, sl_d2].add_(d2(pre))
-            v, spk = lif_step(v, cur, lif_p)
-            s = spk.to(self.dtype)
-            spikes.append(s)
-            if first_spike and t >= self.min_pm_step:
-                if t + 1 >= stop_at:
-                    break
-                if stop_at == T:
-                    decided |= spk[:, sl_pm].any(1)
-                    if bool(decided.all()):
-                        stop_at = min(T, t + 1 + c.feedback_steps)
-                        if t + 1 >= stop_at:
-                            break
-        self.neurons.v = v.v
-        raster = torch.stack(spikes)
+        table = noise_table(self.dtype, self.bias.device)
+        # This decision's window of the table: T*na exploration values, then na tie-breaks.
+        vals = table[(pos[:, None] + self._arange(self.noise_window)[None, :])
+                     % NOISE_TABLE_SIZE]                                  # (B, window)
+        noise = noise_cols = None
+        if explore:
+            vis = self.visits.gather(1, state[:, None])                        # (B, 1)
+            sigma = (c.explore_std / torch.sqrt(1.0 + vis / c.explore_half_visits))[None]
+            noise = vals[:, :T * na].view(B, T, na).transpose(0, 1) * sigma
+            noise_cols = (sl_d1.start + state[:, None] * na + self._arange(na)[None, :])
+        self.visits.scatter_add_(1, state[:, None],
+                                 torch.ones((), dtype=self.dtype,
+                                            device=state.device).expand(B, 1))
+        trains = self._dlpfc_trains() if c.fast_path else None
+        if trains is None:
+            raster, v_end = self._run_reference(state, I_const, noise, noise_cols)
+        elif B >= FAST_COMPACT_MIN_BATCH and c.readout == "first_spike":
+            raster, v_end = self._run_compact(state, I_const, noise, noise_cols, trains[0])
+        else:
+            raster, v_end = self._run_fast(state, I_const, noise, noise_cols, trains[0])
+        self.neurons.v = v_end
+        sl_pm = self.slices["PM"]
         pm = raster[:, :, sl_pm]
         # Tie-break uniforms from the end of this decision's window.
-        tidx = (pos[:, None] + T * na + torch.arange(na, device=pos.device)[None, :]) \
-            % NOISE_TABLE_SIZE
-        table_uniform = torch.special.ndtr(noise_table(self.dtype, self.bias.device)[tidx])
-        ties = TIE_BREAK_SCALE * table_uniform
+        ties = TIE_BREAK_SCALE * torch.special.ndtr(vals[:, T * na:])
         n_run = raster.shape[0]
-        if first_spike:
+        if c.readout == "first_spike":
             any_t = pm.any(2)                                    # (T, B)
             fired = any_t.any(0)
             first = torch.argmax(any_t.to(torch.int8), dim=0)    # first True (0 if none)
@@ -400,6 +443,234 @@ class BDMSNN(nn.Module):
             steps = torch.full((B,), n_run, dtype=torch.int64, device=state.device)
         self.noise_pos = (pos + self.noise_window) % NOISE_TABLE_SIZE
         return Decision(action=action, steps=steps, silent=silent, state=state, raster=raster)
+
+    def _noisy_currents(self, I_const: torch.Tensor, noise: Optional[torch.Tensor],
+                        noise_cols: Optional[torch.Tensor], t0: int, n: int) -> torch.Tensor:
+        """(n, B, N) constant current plus exploration noise of steps t0..t0+n-1."""
+        B = I_const.shape[0]
+        ext = I_const.expand(n, B, -1).clone()
+        if noise is not None:
+            ext.scatter_add_(2, noise_cols.expand(n, B, self.na), noise[t0:t0 + n])
+        return ext
+
+    def _run_reference(self, state: torch.Tensor, I_const: torch.Tensor,
+                       noise: Optional[torch.Tensor], noise_cols: Optional[torch.Tensor]
+                       ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The plain step-by-step simulation of every neuron (the definition the fast path is
+        tested against). Returns the (T, B, N) raster of the steps run and the final
+        membranes (B, N)."""
+        c = self.config
+        B = I_const.shape[0]
+        T = self.horizon
+        W = self.fixed_weights()
+        d1 = self.plastic["DLPFC_StrD1"]
+        d2 = self.plastic["DLPFC_StrD2"]
+        sl_dl, sl_d1 = self.slices["DLPFC"], self.slices["StrD1"]
+        sl_d2, sl_pm = self.slices["StrD2"], self.slices["PM"]
+        first_spike = c.readout == "first_spike"
+        lif_p = self.neurons.params
+        v = LIFState(torch.zeros(B, self.n_neurons, dtype=self.dtype, device=state.device))
+        s = torch.zeros(B, self.n_neurons, dtype=self.dtype, device=state.device)
+        spikes: List[torch.Tensor] = []
+        decided = torch.zeros(B, dtype=torch.bool, device=state.device)
+        stop_at = T
+        chunk: List[torch.Tensor] = []
+        for t in range(T):
+            k = t % NOISE_CHUNK_STEPS
+            if k == 0:
+                chunk = list(self._noisy_currents(I_const, noise, noise_cols, t,
+                                                  min(NOISE_CHUNK_STEPS, T - t)).unbind(0))
+            cur = torch.addmm(chunk[k], s, W)
+            pre = s[:, sl_dl]
+            cur[:, sl_d1].add_(d1(pre))
+            cur[:, sl_d2].add_(d2(pre))
+            v, spk = lif_step(v, cur, lif_p)
+            s = spk.to(self.dtype)
+            spikes.append(s)
+            if first_spike and t >= self.min_pm_step:
+                if t + 1 >= stop_at:
+                    break
+                if stop_at == T:
+                    decided |= spk[:, sl_pm].any(1)
+                    if bool(decided.all()):
+                        stop_at = min(T, t + 1 + c.feedback_steps)
+                        if t + 1 >= stop_at:
+                            break
+        return torch.stack(spikes), v.v
+
+    def _raster(self, B: int) -> torch.Tensor:
+        """A zero raster (T', B, N) for the steps the last decision took (at least
+        ``FAST_RASTER_MIN_STEPS``; :meth:`_grow` extends it): zeroing the whole horizon costs
+        more than the simulation at large batches."""
+        n = min(self.horizon, max(FAST_RASTER_MIN_STEPS, self._alloc_hint))
+        return torch.zeros(n, B, self.n_neurons, dtype=self.dtype, device=self.bias.device)
+
+    def _grow(self, raster: torch.Tensor) -> torch.Tensor:
+        """``raster`` with twice the steps (at most the horizon), the new steps zero."""
+        n = min(self.horizon, 2 * raster.shape[0])
+        out = torch.zeros((n,) + tuple(raster.shape[1:]), dtype=raster.dtype,
+                          device=raster.device)
+        out[:raster.shape[0]] = raster
+        return out
+
+    def _plastic_current(self, state: torch.Tensor) -> torch.Tensor:
+        """(B, N) current of the plastic projections on a step after a DLPFC spike: the
+        projections applied to the one-hot state (zeros outside their target columns)."""
+        B = state.shape[0]
+        onehot = torch.zeros(B, self.ns, dtype=self.dtype, device=state.device)
+        onehot.scatter_(1, state[:, None], 1.0)
+        P = torch.zeros(B, self.n_neurons, dtype=self.dtype, device=state.device)
+        for name, proj in self.plastic.items():
+            P[:, self.slices[self.specs[name].target]] += proj(onehot)
+        return P
+
+    def _run_compact(self, state: torch.Tensor, I_const: torch.Tensor,
+                     noise: Optional[torch.Tensor], noise_cols: Optional[torch.Tensor],
+                     dl_on: List[bool]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The fast path for large batches (first-spike readout): in place, on a shrinking
+        batch.
+
+        Each running network's first PM-spike step (from ``min_pm_step`` on, as the
+        reference) is tracked; a network whose decision is over (``first + 1 +
+        feedback_steps`` steps run) needs no more steps, so once ``FAST_COMPACT_FRACTION`` of
+        the running batch is over it is dropped (every per-network tensor is index-selected).
+        The decision ends when every network's is over (or at the horizon), on the same step
+        as the reference. Raster entries of a network after its own ``steps`` are not
+        simulated (left 0; nothing reads them). The returned membranes are each network's
+        after the last step it was simulated.
+        """
+        c = self.config
+        B, N = I_const.shape
+        T = self.horizon
+        W = self.fixed_weights()
+        lif_p = self.neurons.params
+        dev = state.device
+        P = self._plastic_current(state)
+        raster = self._raster(B)
+        sl_pm = self.slices["PM"]
+        m, fb = self.min_pm_step, c.feedback_steps
+        v_out = torch.zeros(B, N, dtype=self.dtype, device=dev)
+        idx: Optional[torch.Tensor] = None            # rows still running (None: all)
+        v = torch.zeros(B, N, dtype=self.dtype, device=dev)
+        s = torch.zeros(B, N, dtype=self.dtype, device=dev)
+        cur = torch.empty(B, N, dtype=self.dtype, device=dev)
+        spk = torch.empty(B, N, dtype=torch.bool, device=dev)
+        first = torch.full((B,), -1, dtype=torch.int64, device=dev)
+        chunk: Sequence[torch.Tensor] = ()
+        chunk_t0 = 0
+        n_run = T
+        for t in range(T):
+            k = t - chunk_t0
+            if t == 0 or k >= len(chunk):
+                Bc = I_const.shape[0]
+                n = max(1, min(T - t, FAST_CHUNK_ELEMENTS // max(1, Bc * N)))
+                chunk = self._noisy_currents(I_const, noise, noise_cols, t, n).unbind(0)
+                chunk_t0, k = t, 0
+            if t == 0:
+                cur.copy_(chunk[k])
+            else:
+                torch.addmm(chunk[k], s, W, out=cur)
+                if dl_on[t - 1]:
+                    cur.add_(P)
+            lif_step_(v, cur, lif_p, spk)
+            s.copy_(spk)
+            if t >= raster.shape[0]:
+                raster = self._grow(raster)
+            if idx is None:
+                raster[t].copy_(s)
+            else:
+                raster[t].index_copy_(0, idx, s)
+            if t < m:
+                continue
+            fired = spk[:, sl_pm].any(1)
+            first.masked_fill_(fired & (first < 0), t)
+            over = (first >= 0) & (first <= t - fb)      # first + 1 + fb <= t + 1
+            n_over = int(over.sum())
+            if n_over == over.shape[0]:
+                n_run = t + 1
+                break
+            if n_over >= FAST_COMPACT_FRACTION * over.shape[0] and t + 1 < T:
+                keep = torch.nonzero(~over).flatten()
+                done = torch.nonzero(over).flatten()
+                v_out.index_copy_(0, done if idx is None else idx[done], v[done])
+                idx = keep if idx is None else idx[keep]
+                v, s, first = v[keep], s[keep], first[keep]
+                I_const, P = I_const[keep], P[keep]
+                if noise is not None:
+                    noise, noise_cols = noise[:, keep], noise_cols[keep]
+                cur = torch.empty_like(v)
+                spk = torch.empty(v.shape, dtype=torch.bool, device=dev)
+                chunk = ()                              # rebuilt for the remaining rows
+        if idx is None:
+            v_out = v
+        else:
+            v_out.index_copy_(0, idx, v)
+        self._alloc_hint = n_run
+        return raster[:n_run], v_out
+
+    def _run_fast(self, state: torch.Tensor, I_const: torch.Tensor,
+                  noise: Optional[torch.Tensor], noise_cols: Optional[torch.Tensor],
+                  dl_on: List[bool]) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The same simulation with fewer tensor operations per step (bit-identical spikes).
+
+        * The DLPFC train is known in advance (:meth:`_dlpfc_trains`), so the plastic
+          DLPFC->striatum current is one (B, N) tensor ``P`` per decision (the plastic
+          projections applied once to the one-hot state), added on the steps after a DLPFC
+          spike (adding the zeros of the other columns changes nothing).
+        * Constant current and noise of the whole horizon are built at once (in chunks of
+          ``FAST_CHUNK_ELEMENTS``), spikes go into one preallocated raster.
+        * The first-spike stop is not tested on every step: from the step the previous
+          decision stopped, the raster is inspected, the exact stop step computed from it,
+          and the steps run beyond it (whose spikes cannot affect the earlier ones) dropped.
+        """
+        c = self.config
+        B, N = I_const.shape
+        T = self.horizon
+        W = self.fixed_weights()
+        lif_p = self.neurons.params
+        P = self._plastic_current(state)
+        raster = self._raster(B)
+        steps_t = raster.unbind(0)
+        first_spike = c.readout == "first_spike"
+        sl_pm = self.slices["PM"]
+        m = self.min_pm_step
+        chunk_steps = max(1, min(T, FAST_CHUNK_ELEMENTS // max(1, B * N)))
+        next_check = max(m, min(T - 1, self._stop_hint - 1))
+        stop_at = T
+        v = LIFState(torch.zeros(B, N, dtype=self.dtype, device=state.device))
+        v_hist: List[torch.Tensor] = []
+        chunk: Sequence[torch.Tensor] = ()
+        s: Optional[torch.Tensor] = None
+        for t in range(T):
+            k = t % chunk_steps
+            if k == 0:
+                chunk = self._noisy_currents(I_const, noise, noise_cols, t,
+                                             min(chunk_steps, T - t)).unbind(0)
+            # Step 0 has no input spikes (s = 0: the product adds exact zeros).
+            cur = chunk[k] if s is None else torch.addmm(chunk[k], s, W)
+            if s is not None and dl_on[t - 1]:
+                cur.add_(P)
+            v, spk = lif_step(v, cur, lif_p)
+            v_hist.append(v.v)
+            if t >= raster.shape[0]:
+                raster = self._grow(raster)
+                steps_t = raster.unbind(0)
+            s = steps_t[t]
+            s.copy_(spk)
+            if first_spike and stop_at == T and (t >= next_check or t == T - 1) and t >= m:
+                fired_t = raster[m:t + 1, :, sl_pm].any(2)             # (t+1-m, B)
+                if bool(fired_t.any(0).all()):
+                    last = int(torch.argmax(fired_t.to(torch.int8), dim=0).max()) + m
+                    stop_at = min(T, last + 1 + c.feedback_steps)
+                next_check = t + 1
+            if t + 1 >= stop_at:
+                break
+        n_run = min(stop_at, len(v_hist))
+        self._alloc_hint = n_run
+        if first_spike:
+            self._recent_stops = (self._recent_stops + (n_run,))[-FAST_STOP_HISTORY:]
+            self._stop_hint = min(self._recent_stops)
+        return raster[:n_run], v_hist[n_run - 1]
 
     def weights(self) -> Dict[str, torch.Tensor]:
         """Plastic weights (B, ns, na) by projection name (magnitudes)."""

@@ -115,6 +115,32 @@ def lif_step(state: LIFState, current: torch.Tensor, params: LIFParams
     return LIFState(v=v), spikes
 
 
+def lif_step_(v: torch.Tensor, current: torch.Tensor, params: LIFParams,
+              spikes_out: torch.Tensor) -> torch.Tensor:
+    """:func:`lif_step` in place: the same operations in the same order (so bit-identical
+    membranes and spikes), without allocating.
+
+    Args:
+        v: membranes of shape ``S``, advanced in place.
+        current: input current of shape ``S`` (threshold units per step).
+        params: neuron constants.
+        spikes_out: bool tensor of shape ``S`` that receives the spikes.
+    Returns:
+        ``spikes_out``.
+    """
+    a = params.decay
+    if params.v_rest == 0.0:
+        v.mul_(a)
+    else:
+        v.sub_(params.v_rest).mul_(a).add_(params.v_rest)
+    v.add_(current, alpha=params.gain)
+    torch.gt(v, params.threshold, out=spikes_out)
+    v.masked_fill_(spikes_out, params.v_reset)
+    if params.v_floor != -math.inf:
+        v.clamp_min_(params.v_floor)
+    return spikes_out
+
+
 def lif_closed_form(v0: float, current: float, t_steps: torch.Tensor, params: LIFParams
                     ) -> torch.Tensor:
     """Sub-threshold membrane at times ``t_steps`` (no spike) from ``v0`` under constant current.

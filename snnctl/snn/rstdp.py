@@ -1,10 +1,10 @@
 """Reward-modulated STDP as hook-based learning-rule objects (no autograd anywhere).
 
-A rule attaches to a :class:`~snnctl.snn.bdm.BDMSNN` with forward hooks: one on each plastic
-projection (it records the pre-synaptic spikes that reach the synapses on every step) and one
-on the network (at the end of a decision it turns the recorded spikes into STDP and
-eligibility). :meth:`RSTDPRule.reward` then delivers dopamine and changes the weights in place
-under ``torch.no_grad()``. Traces, eligibility, dopamine and the reward baseline are buffers
+A rule attaches to a :class:`~snnctl.snn.bdm.BDMSNN` with forward hooks on the network: at
+the start of a decision it clears its bookkeeping, at the end it turns the decision's raster
+(pre-synaptic arrivals and post-synaptic spikes of every plastic synapse, read from the
+raster's columns) into STDP and eligibility. :meth:`RSTDPRule.reward` then delivers
+dopamine and changes the weights in place under ``torch.no_grad()``. Traces, eligibility, dopamine and the reward baseline are buffers
 (``state_dict()`` holds them). D1 and D2 are modulated with opposite signs
 (``ProjectionSpec.dopamine_sign``).
 
@@ -89,8 +89,15 @@ class RSTDPRule(nn.Module):
         cols = [net.slices[net.specs[n].target].start + net.plastic[n].post_idx
                 for n in self.names]
         self.register_buffer("post_cols", torch.cat(cols).to(dev), persistent=False)
+        pcols = [net.slices[net.specs[n].source].start + net.plastic[n].pre_idx
+                 for n in self.names]
+        self.register_buffer("pre_cols", torch.cat(pcols).to(dev), persistent=False)
         self._ar = torch.zeros(0, dtype=torch.int64)
         self._pow_cache: Dict = {}
+        self._active: Optional[torch.Tensor] = None
+        self._arrivals: Optional[torch.Tensor] = None
+        self._arrivals_key: tuple = ()
+        self._active_key: tuple = ()
         self._kernels: Dict = {}
         self.register_buffer("dopamine", torch.zeros(batch, dtype=dt, device=dev))
         self.register_buffer("baseline", torch.zeros(batch, net.ns, dtype=dt, device=dev))
@@ -113,8 +120,6 @@ class RSTDPRule(nn.Module):
         if self._handles:
             return
         net = self.network
-        for n in self.names:
-            self._handles.append(net.plastic[n].register_forward_hook(self._make_pre_hook(n)))
         self._handles.append(net.register_forward_pre_hook(self._on_decision_start))
         self._handles.append(net.register_forward_hook(self._on_decision_end))
 
@@ -124,31 +129,75 @@ class RSTDPRule(nn.Module):
             h.remove()
         self._handles = []
 
-    def _make_pre_hook(self, name: str):
-        store = self._pre[name]
-
-        def hook(module, inputs, output):
-            store.append(inputs[0])
-        return hook
-
     def _on_decision_start(self, module, inputs) -> None:
         for lst in self._pre.values():
             lst.clear()
 
+    def _active_synapses(self) -> Optional[torch.Tensor]:
+        """(ns, k) indices into ``elig`` of the synapses whose pre-synaptic neuron is the
+        DLPFC neuron of each state, or None when the decision's STDP must be computed on
+        every synapse.
+
+        When the network's DLPFC train is known (:meth:`BDMSNN._dlpfc_trains`: only the
+        current state's DLPFC neuron ever fires) every other synapse has no arrival and so
+        no STDP (0 * trace = 0 exactly): the decision then only adds to these k synapses and
+        only decays the others, with the same result."""
+        net = self.network
+        key = (net.config.fast_path, net.ns, str(self.pre_cols.device))
+        if self._active_key == key:
+            return self._active
+        self._active, self._active_key = None, key
+        sl = net.slices["DLPFC"]
+        if not net.config.fast_path or net._dlpfc_trains() is None:
+            return None
+        if bool(((self.pre_cols < sl.start) | (self.pre_cols >= sl.stop)).any()):
+            return None
+        rows = [torch.nonzero(self.pre_cols == sl.start + st).flatten() for st in range(net.ns)]
+        if len({r.numel() for r in rows}) != 1:
+            return None
+        self._active = torch.stack(rows)
+        return self._active
+
     @torch.no_grad()
     def _on_decision_end(self, module, inputs, out: Decision) -> None:
-        T = out.raster.shape[0]
-        valid = (self._arange(T)[:, None] < out.steps[None, :]).to(out.raster.dtype)[..., None]
-        net = self.network
-        pre = torch.cat([torch.stack(self._pre[n])[:, :, net.plastic[n].pre_idx]
-                         for n in self.names], dim=2) * valid
-        post = out.raster[:, :, self.post_cols] * valid
-        for lst in self._pre.values():
-            lst.clear()
-        self._accumulate(pre, post, out.steps)
+        raster = out.raster
+        T, B = raster.shape[0], raster.shape[1]
+        valid = (self._arange(T)[:, None] < out.steps[None, :]).to(raster.dtype)[..., None]
+        active = self._active_synapses()
+        if active is not None:
+            # Only the current state's synapses have arrivals, all of them the DLPFC train.
+            syn = active[out.state]                                       # (B, k)
+            flat = (self._arange(B)[:, None] * raster.shape[2] + self.post_cols[syn]).flatten()
+            post = raster.reshape(T, -1).index_select(1, flat).view(T, B, -1)
+            self._accumulate_shared(self._arrival_train(T), post, out.steps, syn)
+        else:
+            valid = (self._arange(T)[:, None] < out.steps[None, :]).to(raster.dtype)[..., None]
+            post = raster[:, :, self.post_cols] * valid
+            # Arrivals: the pre-synaptic spike of step t - 1 reaches the synapse on step t.
+            pre = torch.zeros_like(post)
+            torch.mul(raster[:T - 1, :, self.pre_cols], valid[1:], out=pre[1:])
+            self._accumulate(pre, post, out.steps)
         self.last_state.copy_(out.state)
         self.last_action.copy_(out.action)
         self.has_decision.fill_(True)
+
+    def _arrival_train(self, T: int) -> torch.Tensor:
+        """(T,) arrivals at the current state's synapses: the DLPFC train one step late."""
+        train = self.network._dlpfc_trains()[1]
+        key = (T, train.data_ptr())
+        if self._arrivals_key != key:
+            a = torch.zeros(T, dtype=train.dtype, device=train.device)
+            a[1:] = train[:T - 1]
+            self._arrivals, self._arrivals_key = a, key
+        return self._arrivals
+
+    def _accumulate_shared(self, pre: torch.Tensor, post: torch.Tensor, steps: torch.Tensor,
+                           syn: torch.Tensor) -> None:
+        """:meth:`_accumulate` when every given synapse has the same arrivals ``pre`` (T,)
+        (masking beyond each network's ``steps`` is left to the decision weights, which are
+        0 there); the others had none. ``post``: (T, B, k) unmasked spikes of synapses
+        ``syn`` (B, k). Equal to :meth:`_accumulate` up to floating-point rounding."""
+        raise NotImplementedError
 
     def _arange(self, T: int) -> torch.Tensor:
         if self._ar.numel() < T:
@@ -180,8 +229,12 @@ class RSTDPRule(nn.Module):
         lag = steps[None, :] - 1 - self._arange(T)[:, None]
         return torch.where(lag >= 0, pw[lag.clamp(0, T)], torch.zeros((), dtype=pw.dtype))
 
-    def _accumulate(self, pre: torch.Tensor, post: torch.Tensor, steps: torch.Tensor) -> None:
-        """Fold one decision's (T, B, S) arrivals and post spikes into the eligibility."""
+    def _accumulate(self, pre: torch.Tensor, post: torch.Tensor, steps: torch.Tensor,
+                    syn: Optional[torch.Tensor] = None) -> None:
+        """Fold one decision's (T, B, S) arrivals and post spikes into the eligibility.
+
+        ``syn``: (B, S) indices into ``elig`` of the S synapses given (default: every synapse,
+        in order); the others had no arrival in this decision."""
         raise NotImplementedError
 
     # --- rule state -------------------------------------------------------------------------
@@ -203,7 +256,7 @@ class SnnctlRSTDP(RSTDPRule):
     """snnctl's R-STDP: STDP +/-, eligibility across decisions, dopamine with decay."""
 
     @torch.no_grad()
-    def _accumulate(self, pre, post, steps) -> None:
+    def _accumulate(self, pre, post, steps, syn=None) -> None:
         c = self.config
         T = pre.shape[0]
         g_plus = math.exp(-c.dt_steps / c.tau_plus_steps)
@@ -215,7 +268,29 @@ class SnnctlRSTDP(RSTDPRule):
         # c_end = c * g_c^steps + sum_{t < steps} g_c^(steps-1-t) stdp[t]
         w = self._decision_weights(g_c, steps, T)
         carry = self._powers(g_c, T + 2)[steps.clamp_max(T + 1)]
-        self.elig.mul_(carry[:, None]).add_(torch.einsum("tb,tbs->bs", w, stdp))
+        delta = torch.einsum("tb,tbs->bs", w, stdp)
+        self.elig.mul_(carry[:, None])
+        if syn is None:
+            self.elig.add_(delta)
+        else:
+            self.elig.scatter_add_(1, syn, delta)
+
+    @torch.no_grad()
+    def _accumulate_shared(self, pre, post, steps, syn) -> None:
+        # delta[b, j] = sum_t w[t, b] (A+ x_pre[t] post[t, b, j] - A- pre[t] x_post_prev[t, b, j])
+        #             = sum_k post[k, b, j] G[k, b],  G = w A+ x_pre - K-^T (w A- pre)
+        c = self.config
+        T = pre.shape[0]
+        g_plus = math.exp(-c.dt_steps / c.tau_plus_steps)
+        g_minus = math.exp(-c.dt_steps / c.tau_minus_steps)
+        g_c = math.exp(-c.dt_steps / c.tau_elig_steps)
+        x_pre = self._kernel(T, g_plus, True) @ pre                              # (T,)
+        w = self._decision_weights(g_c, steps, T)                                # (T, B)
+        G = w * (c.a_plus * x_pre)[:, None]
+        G.sub_(self._kernel(T, g_minus, False).T @ (w * (c.a_minus * pre)[:, None]))
+        delta = torch.einsum("tb,tbj->bj", G, post)
+        carry = self._powers(g_c, T + 2)[steps.clamp_max(T + 1)]
+        self.elig.mul_(carry[:, None]).scatter_add_(1, syn, delta)
 
     @torch.no_grad()
     def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None) -> None:
@@ -248,12 +323,24 @@ class BraincogRSTDP(RSTDPRule):
     """The reference (BrainCog) rule with its NaN faults fixed; traces reset every decision."""
 
     @torch.no_grad()
-    def _accumulate(self, pre, post, steps) -> None:
+    def _accumulate(self, pre, post, steps, syn=None) -> None:
         c = self.config
         T = pre.shape[0]
         x = (self._kernel(T, c.braincog_trace_decay, True) @ pre.reshape(T, -1)).view_as(pre)
         w = self._decision_weights(c.braincog_elig_decay, steps, T)
-        self.elig.copy_(torch.einsum("tb,tbs->bs", w, x * post))
+        delta = torch.einsum("tb,tbs->bs", w, x * post)
+        if syn is None:
+            self.elig.copy_(delta)
+        else:
+            self.elig.zero_().scatter_(1, syn, delta)
+
+    @torch.no_grad()
+    def _accumulate_shared(self, pre, post, steps, syn) -> None:
+        c = self.config
+        T = pre.shape[0]
+        x = self._kernel(T, c.braincog_trace_decay, True) @ pre                   # (T,)
+        G = self._decision_weights(c.braincog_elig_decay, steps, T) * x[:, None]
+        self.elig.zero_().scatter_(1, syn, torch.einsum("tb,tbj->bj", G, post))
 
     @torch.no_grad()
     def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None) -> None:
