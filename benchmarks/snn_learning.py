@@ -10,6 +10,12 @@ target over the last half of the run.
     python benchmarks/snn_learning.py                 # 100 seeds x 5000 steps, all conditions
     python benchmarks/snn_learning.py --seeds 10 --steps 2000 --conditions default
     python benchmarks/snn_learning.py --set learning_rate=0.05 --set explore_std=0.2
+    python benchmarks/snn_learning.py --conditions turbulence --env reward_brake=0.5
+
+``--set`` overrides BDMSNNConfig fields, ``--env`` env keywords (PlantParams /
+DecisionParams fields). ``correct/state`` is a diagnostic: per state, the fraction of the
+networks whose larger D1 weight picks :func:`~snnctl.envs.decision.correct_action` (the
+learner never sees it).
 """
 
 from __future__ import annotations
@@ -26,6 +32,8 @@ import torch
 
 from snnctl.controllers.snn import BDMSNNController
 from snnctl.envs import BallOnPlateVectorEnv
+from snnctl.envs.decision import correct_action
+from snnctl.envs.ball_on_plate import make_params
 from snnctl.evaluation.metrics import in_target_mask, time_in_target_frac, time_to_target_s
 from snnctl.io import atomic_write_json
 from snnctl.snn import BDMSNNConfig
@@ -34,6 +42,9 @@ HOLD_S = 1.0
 """Hold time of the time-to-target metric (metrics.md default)."""
 INIT_POS_MIN_M = 0.05
 """Random starts in the far regions (|e| >= 0.05 m per axis)."""
+
+D1_PROJECTION = "DLPFC_StrD1"
+"""Name of the plastic Go projection in :meth:`BDMSNN.weights`."""
 
 CONDITIONS: Dict[str, Dict] = {
     "default": dict(env={}, snn={}),
@@ -56,12 +67,26 @@ def _parse_value(text: str):
     return text
 
 
+def greedy_policy(ctl: BDMSNNController) -> np.ndarray:
+    """(B, 2, ns) action of each state with the larger DLPFC->StrD1 weight (ties: 0).
+
+    A diagnostic of what was learned (D1 dominates the choice); the learner never sees it.
+    """
+    w = ctl.network.weights()[D1_PROJECTION].detach().double().numpy()
+    return (w[..., 1] > w[..., 0]).astype(np.int64).reshape(-1, 2, w.shape[1])
+
+
 def run_condition(cond: str, rule: str, seeds: int, steps: int, seed0: int,
-                  overrides: Dict) -> Dict:
-    """Learn on ``seeds`` plates at once; returns the figures and the settings."""
+                  overrides: Dict, env_overrides: Dict = None) -> Dict:
+    """Learn on ``seeds`` plates at once; returns the figures and the settings.
+
+    ``overrides`` replace BDMSNNConfig fields, ``env_overrides`` env keywords (PlantParams /
+    DecisionParams fields) on top of the condition's.
+    """
     spec = CONDITIONS[cond]
+    env_kw = dict(spec["env"], **(env_overrides or {}))
     env = BallOnPlateVectorEnv(num_envs=seeds, max_episode_steps=steps,
-                               init_pos_min_m=INIT_POS_MIN_M, **spec["env"])
+                               init_pos_min_m=INIT_POS_MIN_M, **env_kw)
     cfg = BDMSNNConfig().replace(rule=rule, **spec["snn"], **overrides)
     ctl = BDMSNNController(env.params, env.decision, cfg, seed=seed0)
     ctl.reset(seeds)
@@ -84,6 +109,8 @@ def run_condition(cond: str, rule: str, seeds: int, steps: int, seed0: int,
     reach = [time_to_target_s(inside[:, i], t_s, HOLD_S, fs) for i in range(seeds)]
     hold = np.array([time_in_target_frac(inside[steps // 2:, i]) for i in range(seeds)])
     reached = np.array([r is not None for r in reach])
+    states = np.arange(ctl.decision.n_states)
+    agree = (greedy_policy(ctl) == correct_action(states, ctl.decision)).mean(axis=(0, 1))
     return {
         "condition": cond, "rule": rule, "seeds": seeds, "steps": steps, "seed0": seed0,
         "reach_frac": float(reached.mean()),
@@ -92,7 +119,8 @@ def run_condition(cond: str, rule: str, seeds: int, steps: int, seed0: int,
         "hold_median": float(np.median(hold)),
         "hold_q25": float(np.quantile(hold, 0.25)), "hold_q75": float(np.quantile(hold, 0.75)),
         "silent_decisions": silent, "mean_network_steps": dec_steps / steps,
-        "wall_s": wall, "env": spec["env"], "config": dataclasses.asdict(cfg),
+        "correct_by_state": [round(float(a), 3) for a in agree],
+        "wall_s": wall, "env": env_kw, "config": dataclasses.asdict(cfg),
         "decision": dataclasses.asdict(ctl.decision),
     }
 
@@ -107,6 +135,9 @@ def main(argv: List[str] = None) -> int:
     ap.add_argument("--rules", default="snnctl,braincog", help="comma-separated rules")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="override a BDMSNNConfig field (repeatable)")
+    ap.add_argument("--env", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override an env keyword: PlantParams / DecisionParams field "
+                         "(repeatable; on top of the condition's)")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
@@ -116,6 +147,14 @@ def main(argv: List[str] = None) -> int:
         if key not in BDMSNNConfig.__dataclass_fields__:
             ap.error(f"--set {item!r}: unknown BDMSNNConfig field {key!r}")
         overrides[key] = _parse_value(val)
+    env_overrides = {}
+    for item in args.env:
+        key, _, val = item.partition("=")
+        env_overrides[key] = _parse_value(val)
+    try:
+        make_params(env_overrides)
+    except ValueError as exc:
+        ap.error(f"--env: {exc}")
     results = []
     print(f"{'condition':<15} {'rule':<9} {'seeds':>5} {'steps':>5} {'reach':>6} "
           f"{'hold med':>8} {'q25':>6} {'q75':>6} {'net steps':>9} {'silent':>6} {'wall s':>7}")
@@ -123,12 +162,14 @@ def main(argv: List[str] = None) -> int:
         if cond not in CONDITIONS:
             ap.error(f"unknown condition {cond!r}; allowed: {list(CONDITIONS)}")
         for rule in args.rules.split(","):
-            res = run_condition(cond, rule, args.seeds, args.steps, args.seed0, overrides)
+            res = run_condition(cond, rule, args.seeds, args.steps, args.seed0, overrides,
+                                env_overrides)
             results.append(res)
             print(f"{cond:<15} {rule:<9} {res['seeds']:>5} {res['steps']:>5} "
                   f"{res['reach_frac']:>6.2f} {res['hold_median']:>8.3f} {res['hold_q25']:>6.3f} "
                   f"{res['hold_q75']:>6.3f} {res['mean_network_steps']:>9.2f} "
-                  f"{res['silent_decisions']:>6d} {res['wall_s']:>7.1f}", flush=True)
+                  f"{res['silent_decisions']:>6d} {res['wall_s']:>7.1f}  correct/state "
+                  f"{res['correct_by_state']}", flush=True)
     if args.out:
         atomic_write_json(args.out, {"overrides": overrides, "results": results})
     return 0

@@ -54,6 +54,53 @@ def test_reward_table(prev, e, failed, reward):
     assert axis_reward(np.array(prev), np.array(e), np.array(failed), P9) == reward
 
 
+P_MARGIN = DecisionParams(progress_margin_m=0.001, reward_still=0.1)
+
+
+@pytest.mark.parametrize("prev, e, reward", [
+    (0.0300, 0.0295, 0.1),      # near, |e| changed by less than the margin: still
+    (0.0300, 0.0305, 0.1),      # near, drifting out by less than the margin: still
+    (0.0300, 0.0280, 0.5),      # near, closer by more than the margin
+    (0.0300, 0.0320, -0.5),     # near, farther by more than the margin
+    (0.0600, 0.0620, -1.0),     # far, farther by more than the margin
+    (0.0050, 0.0052, 1.0),      # in target: the margin does not apply
+])
+def test_reward_progress_margin(prev, e, reward):
+    assert axis_reward(np.array(prev), np.array(e), np.array(False), P_MARGIN) == reward
+
+
+# Braking term: a = 0.05 m/s^2, dt = 0.02 s. At |e| = 0.03 m the ball can still stop before
+# the target (|e| - d_target = 0.02 m) from v < sqrt(2 * 0.05 * 0.02) = 0.0447 m/s, i.e. a step
+# closer by less than 0.894 mm.
+P_BRAKE = DecisionParams(brake_decel_m_s2=0.05, brake_step_s=0.02, penalty_overspeed=0.7)
+
+
+@pytest.mark.parametrize("prev, e, reward", [
+    (0.0305, 0.0300, 0.5),      # 25 mm/s approach: can stop, toward reward
+    (0.0315, 0.0300, -0.7),     # 75 mm/s approach: too fast to stop, penalised
+    (-0.0315, -0.0300, -0.7),   # the same on the negative side
+    (0.0300, 0.0315, -0.5),     # moving away: the ordinary away penalty
+    (0.0150, 0.0080, 1.0),      # entered the target: target reward whatever the speed
+])
+def test_reward_brake_term(prev, e, reward):
+    assert axis_reward(np.array(prev), np.array(e), np.array(False), P_BRAKE) == reward
+
+
+def test_reward_terms_off_by_default_keep_the_table():
+    base = DecisionParams()
+    assert base.progress_margin_m == 0.0 and base.brake_decel_m_s2 == 0.0
+    prev = np.array([0.0315, 0.0300, 0.05])
+    e = np.array([0.0300, 0.0300, 0.05])
+    np.testing.assert_array_equal(axis_reward(prev, e, np.array(False), base), [0.5, -0.5, -1.0])
+
+
+@pytest.mark.parametrize("bad", [dict(brake_step_s=0.0), dict(progress_margin_m=-0.001),
+                                 dict(brake_decel_m_s2=float("inf"))])
+def test_reward_term_fields_validated(bad):
+    with pytest.raises(ValueError):
+        DecisionParams(**bad)
+
+
 def test_decoder_signs_and_magnitudes():
     states = np.array([0, 2, 4, 5, 7])
     tilt_plus = decode_action(np.ones(5, dtype=int), states, P9)

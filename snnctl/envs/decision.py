@@ -17,6 +17,14 @@ can oppose the motion inside the target. State indices (9 states)::
 
 (10 states: 4 target/moving-, 5 target/moving+ (v >= 0), and the positive side shifts to 6..9.)
 
+Reward (per axis, per step; :func:`axis_reward`): +``reward_target`` in the target region;
+outside it +``reward_toward`` when |e| decreased, -``penalty_away_near`` / -``penalty_away_far``
+when it did not; with ``progress_margin_m`` > 0, a step whose |e| changed by at most the margin
+(position noise, a ball at rest) earns ``reward_still`` instead; with ``brake_decel_m_s2`` > 0 a
+step closer at a speed v = (|e_prev| - |e|) / ``brake_step_s`` from which the ball cannot stop
+before the target (v^2 > 2 * brake_decel_m_s2 * (|e| - d_target)) earns -``penalty_overspeed``
+instead of +``reward_toward``; -``penalty_fail`` when the ball leaves the movement space.
+
 Actions: 0 accelerates the ball toward -, 1 toward +. The tilt magnitude per region is the
 decoder setting ``tilt_target_rad``, ``tilt_near_rad``, ``tilt_far_rad``.
 """
@@ -58,6 +66,24 @@ class DecisionParams:
     """Penalty (subtracted) in a far region when |e| did not decrease."""
     penalty_fail: float = 5.0
     """Penalty (subtracted) when the ball leaves the movement space."""
+    progress_margin_m: float = 0.0
+    """Outside the target, a step whose |e| changed by at most this (m) counts as *still*
+    and earns ``reward_still`` instead of the toward reward / away penalty (0: off, the
+    paper's table: every step is either closer or not). About the per-step noise of the
+    measured error, it keeps position noise out of the reward."""
+    reward_still: float = 0.0
+    """Reward of a *still* step (see ``progress_margin_m``)."""
+    brake_decel_m_s2: float = 0.0
+    """Braking term (0: off). Outside the target, a step that brought the ball closer at an
+    approach speed v = (|e_prev| - |e|) / ``brake_step_s`` from which it cannot stop before
+    the target with this deceleration (v^2 > 2 * brake_decel * (|e| - d_target)) earns
+    -``penalty_overspeed`` instead of +``reward_toward``: braking while approaching is
+    rewarded at once rather than only through later overshoot penalties."""
+    brake_step_s: float = 0.02
+    """Time between the two errors the reward compares (s): the control period
+    (``PlantParams.control_period_s``, 0.02 s by default)."""
+    penalty_overspeed: float = 0.5
+    """Penalty (subtracted) of an approach too fast to stop (see ``brake_decel_m_s2``)."""
     tilt_target_rad: float = 0.003
     """Decoder: tilt magnitude of an action taken in the target region."""
     tilt_near_rad: float = 0.006
@@ -74,6 +100,8 @@ class DecisionParams:
             if f.name != "state_space" and (not isinstance(v, (int, float)) or v < 0
                                             or not np.isfinite(v)):
                 raise ValueError(f"{f.name}={v!r} must be a finite number >= 0")
+        if self.brake_step_s <= 0:
+            raise ValueError(f"brake_step_s={self.brake_step_s!r} must be > 0")
         if not 0 < self.d_target_m < self.d_near_m:
             raise ValueError(f"need 0 < d_target_m < d_near_m; got d_target_m="
                              f"{self.d_target_m!r}, d_near_m={self.d_near_m!r}")
@@ -130,16 +158,27 @@ def axis_reward(prev_error_m: np.ndarray, error_m: np.ndarray, failed: np.ndarra
     """Shaped per-axis reward of one step, same shape as ``error_m``.
 
     +reward_target in the target region; otherwise +reward_toward if |e| decreased, else
-    -penalty_away_near / -penalty_away_far by region; -penalty_fail where ``failed``
-    (broadcast against ``error_m``).
+    -penalty_away_near / -penalty_away_far by region; with ``progress_margin_m`` > 0 a step
+    whose |e| changed by at most the margin earns ``reward_still`` instead; with
+    ``brake_decel_m_s2`` > 0 an approach too fast to stop before the target earns
+    -penalty_overspeed instead of +reward_toward; -penalty_fail
+    where ``failed`` (broadcast against ``error_m``).
     """
     e = np.asarray(error_m, dtype=np.float64)
     reg = region(e, params)
-    closer = np.abs(e) < np.abs(np.asarray(prev_error_m, dtype=np.float64))
+    change = np.abs(e) - np.abs(np.asarray(prev_error_m, dtype=np.float64))
+    closer = change < 0
+    still = (np.abs(change) <= params.progress_margin_m) & (params.progress_margin_m > 0)
     far = (reg == FAR_NEG) | (reg == FAR_POS)
     away_penalty = np.where(far, params.penalty_away_far, params.penalty_away_near)
+    speed_m_s = -change / params.brake_step_s
+    margin_m = np.maximum(np.abs(e) - params.d_target_m, 0.0)
+    overspeed = (closer & (params.brake_decel_m_s2 > 0)
+                 & (speed_m_s ** 2 > 2.0 * params.brake_decel_m_s2 * margin_m))
+    toward = np.where(overspeed, -params.penalty_overspeed, params.reward_toward)
+    moving = np.where(closer, toward, -away_penalty)
     r = np.where(reg == TARGET, params.reward_target,
-                 np.where(closer, params.reward_toward, -away_penalty))
+                 np.where(still, params.reward_still, moving))
     return np.where(np.broadcast_to(failed, e.shape), -params.penalty_fail, r)
 
 
