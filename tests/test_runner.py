@@ -148,3 +148,37 @@ def test_comparison_over_real_runner_folders(tmp_path):
         assert int(row["n_runs"]) == 3
     pngs = list((tmp_path / "report").glob("*.png"))
     assert pngs and all(p.stat().st_size > 1000 for p in pngs)
+
+
+@pytest.mark.parametrize("controller", ["ppo", "lqr", "pd", "bdm_snn"])
+def test_every_controller_goes_through_the_same_runner_and_files(tmp_path, controller):
+    """mode=ppo trains (a tiny budget here) then evaluates; every controller's run folder has
+    the same files and metric keys."""
+    from snnctl.evaluation.metrics import REQUIRED_METRIC_KEYS
+    from snnctl.evaluation.runfiles import TRAJECTORY_COLUMNS
+
+    cfg, ppo, mode = None, None, "sim"
+    if controller == "ppo":
+        from baselines.ppo import PPOConfig
+
+        ppo, mode = PPOConfig(total_timesteps=2048), "ppo"
+    elif controller == "lqr":
+        cfg = _lqr_config()
+    elif controller == "pd":
+        cfg = _pd_config()
+    else:
+        from snnctl.snn.config import BDMSNNConfig
+
+        cfg = BDMSNNConfig()
+    run_dir = tmp_path / controller
+    metrics = runner.run(spec(controller=controller, controller_config=cfg, ppo=ppo, mode=mode,
+                              steps=300, checkpoint_every=0, plots=True), run_dir)
+    assert metrics["controller"] == controller and metrics["completed"] is True
+    for key in REQUIRED_METRIC_KEYS:
+        assert key in json.loads((run_dir / "metrics.json").read_text())
+    traj = read_trajectory_csv(run_dir / "trajectory.csv")
+    assert all(c in traj for c in TRAJECTORY_COLUMNS) and traj["step"].size == 300
+    assert len(list((run_dir / "plots").glob("*.png"))) >= 4
+    assert runner.load_checkpoint(run_dir)["completed"]
+    if controller == "ppo":
+        assert (run_dir / "ppo_model.zip").is_file()

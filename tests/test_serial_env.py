@@ -416,3 +416,49 @@ def test_pty_disconnect_after_n_frames_names_the_port(tmp_path):
         assert err.value.port == emu.path and env.steps == 29
         assert emu.proc.wait(timeout=10) == 3
         env.close()
+
+
+def test_pty_sim_trained_snn_transfers_and_keeps_learning_over_the_wire(tmp_path):
+    """The paper's transfer over the real wire: the BDM-SNN learns online in simulation from
+    fresh weights, its checkpoint is loaded on the host, and it runs 1,000 lock-step steps on
+    the emulated plate with R-STDP still on: its weights keep changing, every command it sent
+    is within the limits, and every exit levels the plate. (Whether it then holds the ball
+    depends on how well it learned the far states in simulation: see issue 3's figures.)"""
+    from snnctl.controllers.snn import BDMSNNController
+    from snnctl.snn.config import BDMSNNConfig
+
+    sim = BallOnPlateEnv(params=PLANT.replace(init_pos_min_m=0.05), decision=DEC)
+    trained = BDMSNNController(PLANT, DEC, BDMSNNConfig(), seed=2)
+    obs, info = sim.reset(seed=2)
+    trained.reset(1, seed=2)
+    for _ in range(3000):
+        obs, r, term, trunc, info = sim.step(trained.predict(obs)[0])
+        trained.observe(info["axis_reward"][None], info, np.array([term]))
+        if term or trunc:
+            obs, info = sim.reset()
+            trained.reset(1)
+    trained.save(tmp_path / "snn.pt")
+    ctl = BDMSNNController.load(tmp_path / "snn.pt")
+    before = {k: v.copy() for k, v in ctl.weights().items()}
+    np.testing.assert_array_equal(before["StrD1"], trained.weights()["StrD1"])
+    limit = 0.012
+    with Emulator(tmp_path, "--seed", "3") as emu:
+        config = SerialConfig(url=emu.path, max_tilt_rad=limit)
+        with SerialPlateEnv(config, params=PLANT, decision=DEC) as env:
+            obs, info = env.reset(seed=0)
+            ctl.reset(1)
+            steps = 0
+            for _ in range(1000):
+                obs, r, term, trunc, info = env.step(ctl.predict(obs)[0])
+                ctl.observe(info["axis_reward"][None], info, np.array([term]))
+                steps += 1
+                if term:
+                    break
+            stats = env.link_stats()
+        assert emu.wait_for("level")
+        cmds = emu.events("cmd")
+        assert len(cmds) >= steps
+        assert max(max(abs(c["tx_urad"]), abs(c["ty_urad"])) for c in cmds) <= limit * 1e6
+    assert stats["discards_total"] == 0 and stats["resends"] == 0
+    after = ctl.weights()
+    assert not np.array_equal(after["StrD1"], before["StrD1"]), "R-STDP went on over the wire"
