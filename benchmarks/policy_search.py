@@ -31,6 +31,7 @@ from gymnasium.utils import seeding
 from snnctl.envs import BallOnPlateVectorEnv
 from snnctl.envs import decision as dp
 from snnctl.evaluation.metrics import time_to_target_s
+from snn_learning import _parse_value  # noqa: E402  (benchmarks/ is this script's folder)
 
 HOLD_S = 1.0
 """Hold time of the time-to-target metric (metrics.md default)."""
@@ -38,17 +39,6 @@ INIT_POS_MIN_M = 0.05
 """Random starts in the far regions (|e| >= 0.05 m per axis), as in issue 3."""
 MAX_PLATES_PER_CHUNK = 4096
 """Plates simulated at once (bounds memory; the result does not depend on it)."""
-
-
-def _parse_value(text: str):
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    if text in ("true", "false", "True", "False"):
-        return text.lower() == "true"
-    return text
 
 
 def all_policies(n_states: int) -> np.ndarray:

@@ -37,7 +37,7 @@ Rules:
 from __future__ import annotations
 
 import math
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import torch
 from torch import nn
@@ -247,6 +247,17 @@ class RSTDPRule(nn.Module):
         for lst in self._pre.values():
             lst.clear()
 
+    def _reward_rows(self, r: torch.Tensor, mask: Optional[torch.Tensor]
+                     ) -> Tuple[torch.Tensor, torch.Tensor]:
+        """``r`` as a (B,) tensor of the rule's dtype, and the rows that learn from it (a
+        decision to credit, and in ``mask``); a wrong shape raises ``ValueError``."""
+        r = torch.as_tensor(r, dtype=self.dopamine.dtype, device=self.dopamine.device)
+        if r.shape != self.dopamine.shape:
+            raise ValueError(f"reward must have shape {tuple(self.dopamine.shape)}; "
+                             f"got {tuple(r.shape)}")
+        active = self.has_decision if mask is None else (self.has_decision & mask)
+        return r, active
+
     def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None) -> None:
         """Deliver reward ``r`` (B,) for the last decision; rows where ``mask`` is False skip."""
         raise NotImplementedError
@@ -296,11 +307,7 @@ class SnnctlRSTDP(RSTDPRule):
     def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None) -> None:
         c = self.config
         net = self.network
-        r = torch.as_tensor(r, dtype=self.dopamine.dtype, device=self.dopamine.device)
-        if r.shape != self.dopamine.shape:
-            raise ValueError(f"reward must have shape {tuple(self.dopamine.shape)}; "
-                             f"got {tuple(r.shape)}")
-        active = self.has_decision if mask is None else (self.has_decision & mask)
+        r, active = self._reward_rows(r, mask)
         act = active.to(r.dtype)
         rows = torch.arange(r.shape[0], device=r.device)
         if c.baseline == "state":
@@ -346,11 +353,7 @@ class BraincogRSTDP(RSTDPRule):
     def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None) -> None:
         c = self.config
         net = self.network
-        r = torch.as_tensor(r, dtype=self.dopamine.dtype, device=self.dopamine.device)
-        if r.shape != self.dopamine.shape:
-            raise ValueError(f"reward must have shape {tuple(self.dopamine.shape)}; "
-                             f"got {tuple(r.shape)}")
-        active = self.has_decision if mask is None else (self.has_decision & mask)
+        r, active = self._reward_rows(r, mask)
         self.dopamine.copy_(torch.where(active, r, self.dopamine))
         for n in self.names:
             proj = net.plastic[n]
