@@ -150,17 +150,17 @@ def _container(node: Any) -> Dict[str, Any]:
     return OmegaConf.to_container(node, resolve=True) if node is not None else {}
 
 
+def _is_tuple_type(tp: Any) -> bool:
+    """True for ``Tuple[...]`` and ``Optional[Tuple[...]]`` annotations."""
+    args = typing.get_args(tp) if typing.get_origin(tp) is typing.Union else (tp,)
+    return any(typing.get_origin(a) is tuple for a in args)
+
+
 def _typed(group: str, cls: type, values: Dict[str, Any]) -> Any:
     """``cls(**values)`` with lists turned into tuples; errors name the config path."""
     hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for k, v in values.items():
-        if isinstance(v, list) and typing.get_origin(_cli_type(hints.get(k, Any))) in (
-                tuple, typing.Tuple):
-            v = tuple(v)
-        elif isinstance(v, list) and k in hints and "Tuple" in str(hints[k]):
-            v = tuple(v)
-        kwargs[k] = v
+    kwargs = {k: tuple(v) if isinstance(v, list) and _is_tuple_type(hints.get(k)) else v
+              for k, v in values.items()}
     try:
         return cls(**kwargs)
     except ValueError as exc:

@@ -41,7 +41,7 @@ from .envs.params import PlantParams
 from .evaluation.metrics import MetricsParams, compute_metrics, incomplete_metrics
 from .evaluation.runfiles import (METRICS_FILE, TRAJECTORY_FILE, write_metrics_json,
                                   write_trajectory_csv)
-from .io import atomic_torch_save, atomic_write_text
+from .io import atomic_torch_save
 
 log = logging.getLogger("snnctl")
 
@@ -141,11 +141,6 @@ _CONTROLLERS: Dict[str, ControllerFactory] = {}
 def register_controller(name: str, factory: ControllerFactory) -> None:
     """Make ``controller=<name>`` available; ``factory(spec, run_dir)`` builds it."""
     _CONTROLLERS[name] = factory
-
-
-def controller_names() -> List[str]:
-    _register_builtin()
-    return sorted(_CONTROLLERS)
 
 
 def make_controller(spec: RunSpec, run_dir: Optional[Path] = None) -> Controller:

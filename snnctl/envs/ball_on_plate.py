@@ -7,7 +7,6 @@ decision problem. The single env is a batch of one.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 import gymnasium as gym
@@ -18,7 +17,7 @@ from gymnasium.utils import seeding
 from . import decision as dp
 from .observer import ObserverState, observer_init, observer_reset, observer_update
 from .params import PlantParams
-from .physics import NoiseStreams, PlantState, initial_state, measure, plant_step
+from .physics import NoiseStreams, PlantState, StepNoise, initial_state, measure, plant_step
 from .render import render_plate
 
 DEFAULT_MAX_EPISODE_STEPS = 5000
@@ -102,17 +101,14 @@ class PlateBatch:
         self.prev_error[plates] = self.pos_meas[plates] - self.target
 
     def _measure_plates(self, plates: np.ndarray) -> np.ndarray:
-        """Reading of the initial position of ``plates`` from their own streams."""
-        out = np.empty((len(plates), 2))
-        p = self.params
-        for k, plate in enumerate(plates):
-            rng = self.noise.generators[int(plate)]
-            noise_sn = rng.standard_normal(size=2) if p.pos_noise_std_m > 0 else np.zeros(2)
-            pos = self.state.pos_m[plate] + p.pos_noise_std_m * noise_sn
-            if p.pos_quant_m > 0:
-                pos = np.round(pos / p.pos_quant_m) * p.pos_quant_m
-            out[k] = pos
-        return out
+        """Reading (len(plates), 2) of the initial position of ``plates`` through the one
+        sensor model (:func:`measure`), each plate drawing from its own stream."""
+        draws = np.zeros((self.batch, 2))
+        if self.params.pos_noise_std_m > 0:
+            for plate in plates:
+                draws[plate] = self.noise.generators[int(plate)].standard_normal(size=2)
+        noise = StepNoise(kick_m_s=np.zeros_like(draws), meas_std_normal=draws)
+        return measure(self.state, self.params, noise)[plates]
 
     def _observe(self, mask: np.ndarray, meas: np.ndarray, cmd: np.ndarray) -> ObserverState:
         updated = observer_update(self.obs_state, meas, cmd, self.params)

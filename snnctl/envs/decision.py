@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Tuple
 
 import numpy as np
 
@@ -205,7 +204,3 @@ def correct_action(state: np.ndarray, params: DecisionParams) -> np.ndarray:
     if params.state_space == 10:
         act = np.where(s == 4, 1, act)
     return act
-
-
-def region_tuple() -> Tuple[str, ...]:
-    return ("far-", "near-", "target", "near+", "far+")

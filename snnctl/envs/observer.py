@@ -140,8 +140,3 @@ def observer_update(state: ObserverState, pos_meas_m: np.ndarray, cmd_rad: np.nd
         init[..., 0] = z
         new = np.where(first[:, None, None], init, new)
     return ObserverState(est=new, cmd_queue_rad=queue, started=np.ones_like(state.started))
-
-
-def observer_estimate(state: ObserverState, pos_meas_m: np.ndarray):
-    """(position, velocity) the controller sees: the measured position, estimated velocity."""
-    return pos_meas_m, state.est[..., 1]

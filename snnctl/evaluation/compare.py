@@ -43,7 +43,7 @@ from scipy import stats
 
 from ..io import atomic_write_text
 from .metrics import NON_METRIC_KEYS, REQUIRED_METRIC_KEYS
-from .plots import FIGURE_FILES, psd_for_plot, run_params, write_overlay_figures
+from .plots import psd_for_plot, run_params, write_overlay_figures
 from .runfiles import HYDRA_DIR, METRICS_FILE, TRAJECTORY_FILE, read_metrics_json, \
     read_trajectory_csv
 
