@@ -12,6 +12,10 @@
 Observations and rewards come from a pre-recorded run of the simulated plate, so only the
 controller is timed.
 
+The fast path is the network's kernel (``snnctl.snn.bdm._Kernel``: NumPy for small batches,
+torch arithmetic with NumPy bookkeeping for large ones); latency is timed on ``--threads``
+torch threads (default 1: one core), throughput on ``--tp-threads`` (default 1).
+
     python benchmarks/bench_snn.py
     python benchmarks/bench_snn.py --batches 1,64 --latency-n 500 --threads 2
 """
@@ -19,6 +23,7 @@ controller is timed.
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import sys
 import time
@@ -99,10 +104,14 @@ def main(argv: List[str] = None) -> int:
     ap.add_argument("--batches", default="1,64,1024,4096")
     ap.add_argument("--latency-n", type=int, default=2000)
     ap.add_argument("--seconds", type=float, default=3.0, help="time per throughput point")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (latency)")
+    ap.add_argument("--tp-threads", type=int, default=1,
+                    help=f"torch threads (throughput; this machine has {os.cpu_count()} cores, "
+                         "but a second thread does not pay at these array sizes)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, threads {torch.get_num_threads()}")
+    print(f"torch {torch.__version__}, threads {torch.get_num_threads()} (latency), "
+          f"{args.tp_threads} (throughput)")
     env, data = record(1, RECORD_STEPS)
     p50 = {}
     for label, fast in PATHS:
@@ -114,6 +123,7 @@ def main(argv: List[str] = None) -> int:
               f"p50 {np.median(lat):.0f} us, p99 {np.percentile(lat, 99):.0f} us, "
               f"max {lat.max():.0f} us (n={args.latency_n})", flush=True)
     print(f"latency p50 ratio reference/fast: {p50['reference'] / p50['fast']:.1f}x")
+    torch.set_num_threads(args.tp_threads)
     print(f"{'plates':>7} {'path':>9} {'axis-dec/s':>12} {'us/call':>10} {'net steps':>9} "
           f"{'peak RSS MB':>11} {'speed-up':>8} {'same actions':>12}")
     for b in (int(x) for x in args.batches.split(",")):

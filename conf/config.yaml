@@ -16,6 +16,7 @@ defaults:
 
 seed: 0                  # seeds the plant, the controller and (PPO) training
 steps: 5000              # control steps of the run (5000 x 20 ms = 100 s)
+episode_steps: 0         # simulation: restart the plate every N steps, weights kept (0: never)
 checkpoint: null         # start the controller from saved weights (run folder or checkpoint.pt)
 resume: null             # continue an interrupted run (its folder)
 ppo_cache_dir: null      # keep trained PPO models here (a sweep over seeds trains PPO once)

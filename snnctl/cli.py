@@ -197,7 +197,8 @@ def build_spec(cfg: Any, config_text: str = "") -> "Any":
         module, cls_name, _ = NODES["ppo"]
         ppo = _typed("ppo", _load(module, cls_name), _container(cfg.ppo))
     try:
-        return RunSpec(mode=cfg.mode.name, seed=cfg.seed, steps=cfg.steps, plant=plant,
+        return RunSpec(mode=cfg.mode.name, seed=cfg.seed, steps=cfg.steps,
+                       episode_steps=cfg.episode_steps, plant=plant,
                        task=task, controller=name, controller_config=ctrl_cfg,
                        metrics=metrics, serial=serial, ppo=ppo, checkpoint=cfg.checkpoint,
                        ppo_cache_dir=cfg.ppo_cache_dir,

@@ -81,6 +81,11 @@ class RunSpec:
     mode: str = "sim"
     seed: int = 0
     steps: int = 5000
+    episode_steps: int = 0
+    """Simulation: steps per episode — after that many the plate restarts from a new random
+    start and the learner keeps its weights (0: one episode per run, a new one only after a
+    failure). Training for transfer uses short episodes, so that the far states the ball
+    starts in are visited many times."""
     plant: PlantParams = field(default_factory=PlantParams)
     task: dp.DecisionParams = field(default_factory=dp.DecisionParams)
     controller: str = "bdm_snn"
@@ -119,7 +124,11 @@ class RunSpec:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r} must be an integer >= 1")
-        for name in ("checkpoint_every", "tb_every", "tb_scalar_every", "log_every"):
+        if self.episode_steps > 0 and self.mode == "serial":
+            raise ValueError(f"episode_steps={self.episode_steps!r} applies to simulation only; "
+                             f"a real plate's episodes end by serial.max_episode_steps")
+        for name in ("episode_steps", "checkpoint_every", "tb_every", "tb_scalar_every",
+                     "log_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}={v!r} must be an integer >= 0")
@@ -389,6 +398,9 @@ class _Loop:
         self.step = int(start_step)
         self.episode = int(episode)
         self.rec = recorder
+        # Steps of the current episode so far (a resumed run counts them from its trajectory).
+        self.episode_step = int(np.count_nonzero(
+            np.asarray(recorder.columns.get("episode", []), dtype=np.int64) == self.episode))
         self.target = np.asarray(spec.plant.target_m, dtype=np.float64)
 
     # ---------------------------------------------------------------------------------
@@ -453,8 +465,11 @@ class _Loop:
             "in_target": bool(info["in_target"]), "decision_us": decision_us,
             "episode": self.episode, "failed": bool(terminated),
         }
-        if terminated or truncated:
+        self.episode_step += 1
+        if (terminated or truncated
+                or 0 < self.spec.episode_steps <= self.episode_step):
             self.episode += 1
+            self.episode_step = 0
             obs2, _ = env.reset()
             ctrl.reset(batch=1)
         self.obs = np.asarray(obs2)

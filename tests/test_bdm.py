@@ -188,8 +188,16 @@ def test_fast_path_is_used_by_default_and_raster_is_exact_at_small_batch():
     rule = make_rule(net)
     assert net._dlpfc_trains() is not None and rule._active_synapses() is not None
     assert rule._active_synapses().shape == (9, 4)     # D1 and D2 synapses of each state
+    assert net._kernel() is not None                   # the NumPy kernel (batch >= 2)
     ref = BDMSNN(BDMSNNConfig(fast_path=False), 9, 2, batch=2)
+    one = BDMSNN(BDMSNNConfig(), 9, 2, batch=1)        # a single network: torch fast path
+    one_ref = BDMSNN(BDMSNNConfig(fast_path=False), 9, 2, batch=1)
+    assert one._kernel() is None
     for s in range(9):
         st = torch.tensor([s, 8 - s])
         a, b = net(st), ref(st)
-        assert torch.equal(a.raster, b.raster) and torch.equal(net.neurons.v, ref.neurons.v)
+        assert a.columns is not None and b.columns is None
+        assert torch.equal(a.raster, b.raster)                      # every step, every neuron
+        assert torch.equal(a.raster_of([1]), b.raster[:, 1:])
+        a, b = one(st[:1]), one_ref(st[:1])
+        assert torch.equal(a.raster, b.raster) and torch.equal(one.neurons.v, one_ref.neurons.v)

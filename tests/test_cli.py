@@ -110,6 +110,7 @@ def test_overrides_take_effect(tmp_path):
     ("plant.not_a_field=1", ["not_a_field"]),
     ("steps=abc", ["steps", "abc"]),
     ("controller=nonexistent", ["controller", "nonexistent"]),
+    ("episode_steps=-5", ["episode_steps", "-5"]),
 ])
 def test_bad_input_fails_with_a_message_naming_it(tmp_path, override, words):
     proc = snnctl(SHORT + [override], tmp_path, check=False)

@@ -24,7 +24,7 @@ from snnctl.evaluation import (TRAJECTORY_COLUMNS, MetricsParams, compute_metric
                                evaluate_run, incomplete_metrics,
                                read_metrics_json, read_trajectory_csv, write_metrics_json,
                                write_trajectory_csv)
-from snnctl.evaluation.compare import main, mean_ci, read_overrides
+from snnctl.evaluation.compare import GroupSummary, Stat, main, mean_ci, read_overrides, verdict
 from snnctl.evaluation.plots import FIGURE_FILES, plot_run
 
 STEPS = 400
@@ -295,3 +295,15 @@ def test_group_by_override_suffix_and_mixed_params_are_flagged(sweep, tmp_path):
     write_metrics_json(other / "metrics.json", m)
     assert main([str(sweep / "0"), str(other), "--out", str(tmp_path / "b")]) == 0
     assert "different metric parameters" in (tmp_path / "b" / "summary.md").read_text()
+
+
+def test_verdict_names_the_best_group_in_the_metric_s_direction():
+    def group(label, std, frac):
+        return GroupSummary(group=(label,), label=label, runs=[],
+                            stats={"std_error_x_m": Stat(std, 0.001, 3),
+                                   "time_in_target_frac": Stat(frac, 0.01, 3)})
+    groups = [group("ppo", 0.002, 0.97), group("bdm_snn", 0.040, 0.03)]
+    assert verdict("std_error_x_m", groups).startswith("**std_error_x_m**: lowest is ppo")
+    line = verdict("time_in_target_frac", groups)
+    assert line.startswith("**time_in_target_frac**: highest is ppo"), line
+    assert "intervals do not overlap" in line

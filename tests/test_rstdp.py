@@ -57,7 +57,8 @@ def test_eligibility_decays_with_its_time_constant_across_decisions():
 
 def _active_decision(lr=0.01, **cfg):
     """A network in state 3 where the D1 and D2 neurons of action 1 fire; its rule."""
-    net = BDMSNN(BDMSNNConfig(dtype="float64", w_d2_init=0.5, w_d2_max=0.6, baseline="none",
+    cfg = {"baseline": "none", **cfg}
+    net = BDMSNN(BDMSNNConfig(dtype="float64", w_d2_init=0.5, w_d2_max=0.6,
                               learning_rate=lr, **cfg), 9, 2, batch=1)
     net.explore = False
     rule = make_rule(net)
@@ -151,9 +152,10 @@ def test_no_autograd_and_no_tensor_leak():
 
 def test_contextual_bandit_learns_within_20_visits_per_state():
     """9 states, a known correct action each (+1 if chosen, -1 otherwise): after 20 visits
-    per state, learning online with exploration, the networks choose correctly >= 95 %."""
+    per state, learning online with exploration, the networks choose correctly >= 95 %.
+    A bandit has no future: discount 0 (the TD error is then reward - V(s))."""
     B, ns = 32, 9
-    net = BDMSNN(BDMSNNConfig(), ns, 2, batch=B, seeds=range(B))
+    net = BDMSNN(BDMSNNConfig(td_discount=0.0), ns, 2, batch=B, seeds=range(B))
     rule = make_rule(net)
     rng = np.random.default_rng(5)
     correct = torch.as_tensor(rng.integers(0, 2, size=(B, ns)))
@@ -185,3 +187,60 @@ def test_reset_state_clears_traces_eligibility_and_dopamine():
     w = net.plastic["DLPFC_StrD1"].weight.clone()
     rule.reward(torch.tensor([1.0], dtype=torch.float64))     # nothing to credit after reset
     assert torch.equal(net.plastic["DLPFC_StrD1"].weight, w)
+
+
+def _td_decision(v_state, **cfg):
+    """A td-rule network after a decision in state 3 (action 1's D1/D2 fired), critic V set."""
+    net, rule, out = _active_decision(baseline="td", **cfg)
+    rule.baseline[0] = torch.as_tensor(v_state, dtype=torch.float64)
+    return net, rule, out
+
+
+@pytest.mark.parametrize("next_state, sign", [(5, +1), (1, -1)])
+def test_td_dopamine_waits_for_the_next_state_and_follows_its_value(next_state, sign):
+    """baseline="td": the reward is held until the next decision names s'; the release is
+    (1-g) r + g V(s') - V(s), so reaching a better-valued state potentiates D1 (and depresses
+    D2) of the pair that led there even with zero reward, and a worse one does the opposite."""
+    values = [0.0] * 9
+    values[5], values[1] = 1.0, -1.0
+    net, rule, out = _td_decision(values)
+    assert int(out.action) == 1
+    d1, d2 = net.plastic["DLPFC_StrD1"], net.plastic["DLPFC_StrD2"]
+    w1, w2 = d1.weight.clone(), d2.weight.clone()
+    rule.reward(torch.tensor([0.0], dtype=torch.float64))
+    assert torch.equal(d1.weight, w1) and bool(rule.has_pending[0])     # waits for s'
+    elig1 = rule.eligibility("DLPFC_StrD1")[0, 7].item()
+    net(torch.tensor([next_state]))                                     # s' is known now
+    g, c = rule.config.td_discount, rule.config
+    td = g * values[next_state] - values[3]
+    assert not bool(rule.has_pending[0])
+    assert d1.weight[0, 7].item() == pytest.approx(w1[0, 7].item()
+                                                   + c.learning_rate * td * elig1)
+    assert sign * (d1.weight[0, 7] - w1[0, 7]) > 0 and sign * (d2.weight[0, 7] - w2[0, 7]) < 0
+    assert rule.baseline[0, 3].item() == pytest.approx(c.baseline_rate * td)  # critic moved
+
+
+def test_td_terminal_reward_settles_at_once_with_no_next_value():
+    values = [0.5] * 9
+    net, rule, out = _td_decision(values)
+    w = net.plastic["DLPFC_StrD1"].weight.clone()
+    elig = rule.eligibility("DLPFC_StrD1")[0, 7].item()
+    rule.reward(torch.tensor([-5.0], dtype=torch.float64), terminal=torch.tensor([True]))
+    c = rule.config
+    td = (1 - c.td_discount) * -5.0 - 0.5
+    assert not bool(rule.has_pending[0])
+    assert net.plastic["DLPFC_StrD1"].weight[0, 7].item() == pytest.approx(
+        max(w[0, 7].item() + c.learning_rate * td * elig, c.w_min))
+    assert net.plastic["DLPFC_StrD1"].weight[0, 7] < w[0, 7]
+    rule.reset_state()
+    assert not rule.has_pending.any()
+
+
+def test_td_masked_rows_keep_no_pending_reward():
+    net = BDMSNN(BDMSNNConfig(baseline="td"), 9, 2, batch=2)
+    rule = make_rule(net)
+    net(torch.tensor([2, 6]))
+    rule.reward(torch.tensor([1.0, 1.0]), mask=torch.tensor([True, False]))
+    assert rule.has_pending.tolist() == [True, False]
+    with pytest.raises(ValueError, match="shape"):
+        rule.reward(torch.ones(3))

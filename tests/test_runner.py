@@ -65,11 +65,13 @@ def spec(**changes) -> runner.RunSpec:
     return dataclasses.replace(base, **changes)
 
 
-def test_sigint_then_resume_equals_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("episode_steps", [0, 150])
+def test_sigint_then_resume_equals_uninterrupted_run(tmp_path, episode_steps):
+    """Also with short episodes: the cut (step 333) falls inside the third 150-step one."""
     runner.register_controller("interrupting", _snn)
     _Interrupter.fired = False
     with pytest.raises(runner.RunInterrupted) as info:
-        runner.run(spec(), tmp_path / "cut")
+        runner.run(spec(episode_steps=episode_steps), tmp_path / "cut")
     assert info.value.step == 333 and info.value.exit_code == 130
     assert "resume=" in str(info.value)
     partial = json.loads((tmp_path / "cut" / "metrics.json").read_text())
@@ -77,10 +79,15 @@ def test_sigint_then_resume_equals_uninterrupted_run(tmp_path):
     assert read_trajectory_csv(tmp_path / "cut" / "trajectory.csv")["step"].size == 333
 
     runner.resume(tmp_path / "cut")
-    runner.run(spec(), tmp_path / "whole")  # _Interrupter.fired: no interrupt this time
+    runner.run(spec(episode_steps=episode_steps), tmp_path / "whole")  # no interrupt this time
     cut = read_trajectory_csv(tmp_path / "cut" / "trajectory.csv")
     whole = read_trajectory_csv(tmp_path / "whole" / "trajectory.csv")
     assert cut["step"].size == 800
+    if episode_steps:
+        lengths = np.bincount(whole["episode"].astype(np.int64))
+        assert lengths.max() == episode_steps and len(lengths) >= 800 // episode_steps + 1
+        # An episode shorter than episode_steps ended by a failure (or is the last one).
+        assert all(whole["failed"][np.cumsum(lengths)[:-1] - 1][lengths[:-1] < episode_steps])
     for col in whole:
         if col != "decision_us":
             np.testing.assert_array_equal(cut[col], whole[col], err_msg=col)

@@ -309,7 +309,9 @@ HOST_SCRIPT = textwrap.dedent("""
         obs, _ = env.reset(seed=0)
         k = 0
         while True:
-            obs, *_ = env.step(ctl.predict(obs)[0])
+            obs, _, term, trunc, _ = env.step(ctl.predict(obs)[0])
+            if term or trunc:          # keep running until the signal, however long it takes
+                obs, _ = env.reset()
             k += 1
             if k == 100:
                 print("running", flush=True)
@@ -418,40 +420,49 @@ def test_pty_disconnect_after_n_frames_names_the_port(tmp_path):
         env.close()
 
 
-def test_pty_sim_trained_snn_transfers_and_keeps_learning_over_the_wire(tmp_path):
+def test_pty_sim_trained_snn_brings_the_emulated_ball_into_the_target(tmp_path):
     """The paper's transfer over the real wire: the BDM-SNN learns online in simulation from
-    fresh weights, its checkpoint is loaded on the host, and it runs 1,000 lock-step steps on
-    the emulated plate with R-STDP still on: its weights keep changing, every command it sent
-    is within the limits, and every exit levels the plate. (Whether it then holds the ball
-    depends on how well it learned the far states in simulation: see issue 3's figures.)"""
+    fresh weights (10,000 steps in 5 s episodes from far starts), its checkpoint is loaded on
+    the host, and over 1,000 lock-step steps on the emulated plate (its own seed, a far
+    start) with R-STDP still on it brings the ball into the target region; its weights keep
+    changing, every command it sent is within the limits, and every exit levels the plate.
+    (Measured over 50 training x start seeds in simulation with this recipe: the ball enters
+    the target region in 98 % (the previous one-step reward baseline: 10 %), holds it for 1 s
+    in 36 %, leaves the plate in 20 % — issue 3's learning figures set these rates.)"""
     from snnctl.controllers.snn import BDMSNNController
     from snnctl.snn.config import BDMSNNConfig
 
-    sim = BallOnPlateEnv(params=PLANT.replace(init_pos_min_m=0.05), decision=DEC)
-    trained = BDMSNNController(PLANT, DEC, BDMSNNConfig(), seed=2)
+    far = PLANT.replace(init_pos_min_m=0.05)
+    sim = BallOnPlateEnv(params=far, decision=DEC)
+    trained = BDMSNNController(far, DEC, BDMSNNConfig(), seed=2)
     obs, info = sim.reset(seed=2)
     trained.reset(1, seed=2)
-    for _ in range(3000):
+    episode_steps = 0
+    for _ in range(10_000):
         obs, r, term, trunc, info = sim.step(trained.predict(obs)[0])
         trained.observe(info["axis_reward"][None], info, np.array([term]))
-        if term or trunc:
+        episode_steps += 1
+        if term or trunc or episode_steps == 250:
             obs, info = sim.reset()
             trained.reset(1)
+            episode_steps = 0
     trained.save(tmp_path / "snn.pt")
     ctl = BDMSNNController.load(tmp_path / "snn.pt")
     before = {k: v.copy() for k, v in ctl.weights().items()}
     np.testing.assert_array_equal(before["StrD1"], trained.weights()["StrD1"])
     limit = 0.012
-    with Emulator(tmp_path, "--seed", "3") as emu:
+    with Emulator(tmp_path, "--seed", "3", "--plant", "init_pos_min_m=0.05") as emu:
         config = SerialConfig(url=emu.path, max_tilt_rad=limit)
         with SerialPlateEnv(config, params=PLANT, decision=DEC) as env:
             obs, info = env.reset(seed=0)
+            start_m = np.abs(obs[:2] - np.asarray(PLANT.target_m))
             ctl.reset(1)
-            steps = 0
+            steps, entered = 0, False
             for _ in range(1000):
                 obs, r, term, trunc, info = env.step(ctl.predict(obs)[0])
                 ctl.observe(info["axis_reward"][None], info, np.array([term]))
                 steps += 1
+                entered |= bool(info["in_target"])
                 if term:
                     break
             stats = env.link_stats()
@@ -459,6 +470,8 @@ def test_pty_sim_trained_snn_transfers_and_keeps_learning_over_the_wire(tmp_path
         cmds = emu.events("cmd")
         assert len(cmds) >= steps
         assert max(max(abs(c["tx_urad"]), abs(c["ty_urad"])) for c in cmds) <= limit * 1e6
+    assert np.max(start_m) >= 0.05 - 0.005, f"the emulated ball started near the target: {start_m}"
+    assert entered, f"the ball never entered the target region in {steps} steps"
     assert stats["discards_total"] == 0 and stats["resends"] == 0
     after = ctl.weights()
     assert not np.array_equal(after["StrD1"], before["StrD1"]), "R-STDP went on over the wire"

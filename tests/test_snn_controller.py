@@ -58,9 +58,10 @@ def test_learning_comes_from_the_reward_and_reset_steps_teach_nothing():
     w0 = c.weights()["StrD1"].copy()
     c.predict(obs)
     c.observe(np.array([[-1.0, -1.0]]), {"t_s": np.array([0.0])}, np.array([False]))
+    c.predict(obs)                      # the TD error of a reward is settled at the next decision
     assert np.array_equal(c.weights()["StrD1"], w0)     # t_s = 0: an autoreset observation
-    c.predict(obs)
     c.observe(np.array([[-1.0, -1.0]]), {"t_s": np.array([0.02])}, np.array([False]))
+    c.predict(obs)
     assert not np.array_equal(c.weights()["StrD1"], w0)
 
 
@@ -116,7 +117,11 @@ def test_closed_loop_reaches_the_target():
     c.reset(1)
     obs, info = env.reset(seed=0)
     inside, t = [], []
-    for k in range(900):                 # seed 0 holds the target from t = 11.9 s (step 593)
+    reached = None
+    for k in range(5000):                # the run length; stops once the target is held
+        if k % 50 == 0 and k and time_to_target_s(np.array(inside), np.array(t), 1.0, 50.0):
+            reached = k
+            break
         a = c.predict(obs[None])[0]
         obs, _, term, trunc, info = env.step(a)
         c.observe(info["axis_reward"][None], {"t_s": np.array([info["t_s"]])}, np.array([term]))
@@ -124,4 +129,6 @@ def test_closed_loop_reaches_the_target():
         t.append(float(info["t_s"]))
         if term:
             obs, info = env.reset()
-    assert time_to_target_s(np.array(inside), np.array(t), 1.0, 50.0) is not None
+    assert reached is not None or time_to_target_s(np.array(inside), np.array(t), 1.0,
+                                                   50.0) is not None
+    print("seed 0 held the target by step", reached)

@@ -107,10 +107,11 @@ class BDMSNNController:
         learn_rows = np.ones(self.n_plates, dtype=bool)
         if t_s is not None:
             learn_rows = np.asarray(t_s, dtype=np.float64).reshape(-1) > 0
+        term = np.asarray(terminated, dtype=bool).reshape(-1)
         if self.config.learn:
             mask = torch.from_numpy(np.repeat(learn_rows, AXES))
-            self.rule.reward(torch.from_numpy(r.reshape(-1)).to(self.network.dtype), mask)
-        term = np.asarray(terminated, dtype=bool).reshape(-1)
+            self.rule.reward(torch.from_numpy(r.reshape(-1)).to(self.network.dtype), mask,
+                             terminal=torch.from_numpy(np.repeat(term, AXES)))
         if term.any():
             rows = torch.from_numpy(np.repeat(term, AXES))
             self.rule.reset_state(rows)
@@ -182,7 +183,7 @@ class BDMSNNController:
         if self._last is None:
             return {}
         T = int(self._last.steps[0])
-        r = self._last.raster[:T, 0].cpu().numpy() > 0
+        r = self._last.raster_of([0])[:T, 0].cpu().numpy() > 0
         return {name: r[:, sl] for name, sl in self.network.slices.items()}
 
     def last_decision_steps(self) -> np.ndarray:

@@ -19,8 +19,9 @@ Written into ``--out``:
   confidence interval of the mean; empty for a single run) and ``<metric>_n`` (runs with a
   value: e.g. ``time_to_target_s`` is null for a run that never held the target). Full
   precision.
-- ``summary.md``: the same table as ``mean ± CI``, a verdict per metric (which group is lower
-  and whether the intervals overlap), the runs not averaged, and the figures.
+- ``summary.md``: the same table as ``mean ± CI``, a verdict per metric (which group is lowest,
+  or highest for :data:`~snnctl.evaluation.metrics.HIGHER_IS_BETTER`, and whether the
+  intervals overlap), the runs not averaged, and the figures.
 - ``runs.csv``: every run found, its group, status and reason.
 - The figures of :data:`snnctl.evaluation.plots.FIGURE_FILES`: time-domain figures show one
   representative run per group (its lowest seed); the PSD figure shows, per group, the mean
@@ -42,7 +43,7 @@ import numpy as np
 from scipy import stats
 
 from ..io import atomic_write_text
-from .metrics import NON_METRIC_KEYS, REQUIRED_METRIC_KEYS
+from .metrics import HIGHER_IS_BETTER, NON_METRIC_KEYS, REQUIRED_METRIC_KEYS
 from .plots import psd_for_plot, run_params, write_overlay_figures
 from .runfiles import HYDRA_DIR, METRICS_FILE, TRAJECTORY_FILE, read_metrics_json, \
     read_trajectory_csv
@@ -270,13 +271,16 @@ def _interval(s: Stat) -> Optional[Tuple[float, float]]:
 
 
 def verdict(metric: str, groups: Sequence[GroupSummary]) -> str:
-    """One line: which group has the lower mean and whether the intervals overlap."""
+    """One line: which group has the best mean (the lowest, the highest for a metric in
+    :data:`~snnctl.evaluation.metrics.HIGHER_IS_BETTER`) and whether the intervals overlap."""
     have = [g for g in groups if g.stats[metric].mean is not None]
     if len(have) < 2:
         return f"**{metric}**: fewer than two groups have a value; no comparison."
-    have.sort(key=lambda g: g.stats[metric].mean)
+    higher = metric in HIGHER_IS_BETTER
+    have.sort(key=lambda g: g.stats[metric].mean, reverse=higher)
     low = have[0]
-    text = [f"**{metric}**: lowest is {low.label} ({_fmt(low.stats[metric])})"]
+    text = [f"**{metric}**: {'highest' if higher else 'lowest'} is {low.label} "
+            f"({_fmt(low.stats[metric])})"]
     lo_int = _interval(low.stats[metric])
     for g in have[1:]:
         other = _interval(g.stats[metric])

@@ -44,6 +44,10 @@ REQUIRED_METRIC_KEYS = (
 )
 """Keys every ``metrics.json`` has (the run-folder contract of issue 4)."""
 
+HIGHER_IS_BETTER = ("time_in_target_frac",)
+"""Metrics where a higher value is better (for every other one, lower is better or the
+comparison only orders the groups)."""
+
 NON_METRIC_KEYS = ("steps", "seed", "controller", "mode", "completed", "params",
                    "eval_start_step", "eval_steps", "position_source", "error")
 """Keys of a metrics dict that describe the run rather than score it (not averaged)."""

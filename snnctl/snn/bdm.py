@@ -30,13 +30,26 @@ Each decision starts from rest (every membrane, spike and delayed output cleared
 
 Speed (``config.fast_path``, default on; off runs the plain step-by-step reference
 :meth:`BDMSNN._run_reference`). DLPFC has no inputs, so its spike train is the same for every
-network, state and decision and is computed once; the plastic DLPFC->striatum current is then
-one (B, N) tensor per decision, currents and noise are prepared for many steps at once, and
-the stop is looked for lazily (small batches) or finished networks are dropped from the
-running batch (large batches). The spikes of every step a network runs, the decisions, steps
-and visits are bit-identical to the reference; the rule's eligibility (and so the weights)
-equal it up to floating-point summation order. On the large-batch path a network is not
-simulated after its own ``steps`` (its raster entries there stay 0; nothing reads them).
+network, state and decision and is computed once. For the default case (first-spike readout,
+float32, CPU, at least ``FAST_KERNEL_MIN_BATCH`` networks) a decision runs through the
+kernel (:class:`_Kernel`): only the sub-network that can matter for the input state is
+simulated (19 columns instead of 55 neurons for ns = 9, na = 2: the state's own striatal
+neurons, one column per action for the other states' striatal neurons, which all behave
+alike, the state's DLPFC neuron, then STN .. PM), in NumPy for small batches (about 1 us per
+operation on tiny arrays against 3-10 us for torch) and with torch arithmetic plus NumPy
+bookkeeping for large ones, dropping networks whose decision is over. The decision then
+carries the kernel's spikes (:attr:`Decision.spikes`, mapped to neurons by
+:attr:`Decision.columns`; :attr:`Decision.raster` is built from them on demand) and the spikes
+the learning rule reads (:attr:`Decision.post`). Otherwise (a single network, float64, count
+readout, another device) the torch fast path runs: the plastic DLPFC->striatum current is one
+(B, N) tensor per decision, currents and noise are prepared for many steps at once, and the
+stop is looked for lazily (small batches) or finished networks are dropped from the running
+batch (large batches). Either way the spikes of every step a network runs, the decisions,
+steps and visits equal the reference (the kernel's floating-point argument is in
+:class:`_Kernel`); the rule's eligibility (and so the weights) equal it up to floating-point
+summation order. On the large-batch paths a network is not simulated after its own ``steps``
+(its raster entries there stay 0; nothing reads them), and the kernel keeps no final
+membranes (``neurons.v`` is left empty: every decision starts from rest).
 
 Randomness is per network, so that B networks in one call equal B single calls: a fixed
 table of ``NOISE_TABLE_SIZE`` standard normals (seed ``NOISE_TABLE_SEED``) is read by each
@@ -47,6 +60,7 @@ advancing by a fixed window per decision). A network's stream repeats after
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
 
@@ -55,7 +69,7 @@ import torch
 from torch import nn
 
 from .config import BDMSNNConfig
-from .lif import LIF, LIFState, lif_step, lif_step_
+from .lif import LIF, LIFState, NumpyLIF, lif_step, lif_step_, lif_step_split_
 from .projections import EXCITATORY, INHIBITORY, PlasticProjection, Projection, make_mask
 
 NOISE_TABLE_SIZE = 1 << 22
@@ -81,6 +95,24 @@ FAST_CHUNK_ELEMENTS = 1 << 18
 once (the whole horizon for small batches, a few steps for large ones)."""
 SEED_MIX = 0x9E3779B1
 """Odd 32-bit constant that spreads network seeds over the noise table."""
+FAST_KERNEL_MIN_BATCH = 2
+"""Fast path: the NumPy kernel (:class:`_Kernel`) runs batches of at least this many networks
+(torch evaluates a one-row ``addmm`` as a matrix-vector product whose summation order differs,
+so single networks keep the torch fast path, which uses the same ``addmm`` as the
+reference)."""
+FAST_PATTERN_BITS = 10
+"""Kernel: at most this many source columns for a target whose summed input is read from a
+table (2**bits entries)."""
+FLOAT32_SIGNIFICAND_BITS = 24
+"""Significand bits of float32 (sums of weights on a common power-of-two grid are exact up to
+2**24 grid units)."""
+FAST_KERNEL_CHUNK_STEPS = 8
+"""Kernel (large batches): steps of constant current and noise prepared at once."""
+FAST_TAIL_BATCH = 256
+"""Kernel (large batches): once fewer networks than this still run, the rest of the decision
+continues in NumPy (per-operation cost dominates there: about 1 us against 5-10 us)."""
+SIGMA_TABLE_MIN = 1024
+"""Kernel: first size of the table of exploration std by visit count (it doubles as needed)."""
 
 
 @dataclass(frozen=True)
@@ -164,9 +196,39 @@ class Decision(NamedTuple):
     """(B,) bool: no PM spike (first-spike readout) / no PM spike in the window (count)."""
     state: torch.Tensor
     """(B,) int64 the input state."""
-    raster: torch.Tensor
-    """(T, B, N) spikes (0/1, network dtype) of every neuron on the steps that were run
-    (entries of network b at steps >= ``steps[b]`` may be 0 on the large-batch fast path)."""
+    spikes: torch.Tensor
+    """(T, B, M) spikes of the simulated columns on the steps that were run: the full raster
+    (M = N neurons, network dtype) when ``columns`` is None; else (bool) the NumPy kernel's
+    columns (:class:`_Kernel`), mapped to the neurons by ``columns``."""
+    columns: Optional[torch.Tensor] = None
+    """(B, N) int64: the column of ``spikes`` that holds each neuron's spikes (M: a neuron that
+    never fires); None when ``spikes`` is the raster."""
+    post: Optional[torch.Tensor] = None
+    """(T, B, k) bool spikes of the post-synaptic neurons of the plastic synapses from the
+    input state's DLPFC neuron (projections in network order, then synapse order: what the
+    learning rule reads), when the kernel ran: dense on small batches, a sparse COO tensor of
+    the spikes up to each network's end on large ones (entries of network b at steps >=
+    ``steps[b]`` may be missing); None otherwise (the rule reads the raster)."""
+
+    @property
+    def raster(self) -> torch.Tensor:
+        """(T, B, N) spikes (0/1) of every neuron on the steps that were run (entries of network
+        b at steps >= ``steps[b]`` may be 0 on the large-batch fast paths). Built from
+        ``spikes`` on demand when the kernel ran (float32: the kernel's dtype)."""
+        return self.raster_of(None)
+
+    def raster_of(self, rows: Optional[Sequence[int]]) -> torch.Tensor:
+        """:attr:`raster` of the networks ``rows`` only (None: all), (T, len(rows), N)."""
+        spikes, cols = self.spikes, self.columns
+        if rows is not None:
+            rows_t = torch.as_tensor(rows, dtype=torch.int64).reshape(-1)
+            spikes = spikes[:, rows_t]
+            cols = None if cols is None else cols[rows_t]
+        if cols is None:
+            return spikes
+        T, B, _ = spikes.shape
+        pad = torch.cat([spikes, torch.zeros(T, B, 1, dtype=spikes.dtype)], 2)
+        return pad.gather(2, cols.unsqueeze(0).expand(T, -1, -1)).to(torch.float32)
 
 
 def _mix_seed(seed: torch.Tensor) -> torch.Tensor:
@@ -256,6 +318,13 @@ class BDMSNN(nn.Module):
         self._trains_key: Tuple = ()
         self._alloc_hint = 0          # fast path: steps of the last decision (raster size)
         self._recent_stops: Tuple[int, ...] = ()
+        self._kernel_obj: Optional[_Kernel] = None
+        self._kernel_key: Tuple = ()
+        self._sigma_table: Optional[np.ndarray] = None
+        self._visits_key: Tuple = ()
+        self._visits_integral = False
+        self._visit_bound = 0.0
+        self._rows_cache = np.zeros(0, dtype=np.int64)
         self._stop_hint = 0     # fast path: step count of the last decision (no effect
         #                               on results, only on when the stop is first looked for)
         self.register_buffer("visits", torch.zeros(0))
@@ -318,6 +387,7 @@ class BDMSNN(nn.Module):
     def _apply(self, fn, *args, **kwargs):
         self._w_cache, self._w_tensors = None, None      # .to() / .double() make new tensors
         self._ar_cache, self._trains, self._trains_key = None, None, ()
+        self._kernel_obj, self._kernel_key, self._sigma_table = None, (), None
         return super()._apply(fn, *args, **kwargs)
 
     def fixed_weights(self) -> torch.Tensor:
@@ -381,9 +451,363 @@ class BDMSNN(nn.Module):
         self._trains_key = key
         return self._trains
 
+    def _kernel(self) -> Optional[_Kernel]:
+        """The NumPy kernel for this network, or None where it does not apply (reference
+        path, count readout, float64, not on the CPU, a single network, or a structure the
+        kernel cannot reproduce exactly: ``_Kernel.reason``)."""
+        c = self.config
+        if not (c.fast_path and c.readout == "first_spike" and self.dtype == torch.float32
+                and self.bias.device.type == "cpu" and self.batch >= FAST_KERNEL_MIN_BATCH):
+            return None
+        W = self.fixed_weights()
+        key = (self._w_key, id(W), self.bias._version, self.bias.data_ptr())
+        if self._kernel_key != key:
+            trains = self._dlpfc_trains()
+            k = _Kernel(self) if trains is not None else None
+            if k is not None and k.ok:
+                k.dl_on = list(trains[0])
+                table = noise_table(self.dtype, self.bias.device)
+                k.table = table.numpy()
+                k.Wx_t = torch.from_numpy(k.Wx)
+                k.C0_t = torch.from_numpy(k.C0)
+                k.tie_offsets = np.arange(self.horizon * self.na, self.noise_window)
+                k.groups_t = [(j0, j1, pc, torch.from_numpy(lut)) for j0, j1, pc, lut in k.groups]
+            self._kernel_obj = k if k is not None and k.ok else None
+            self._kernel_key = key
+        return self._kernel_obj
+
+    def _sigma(self, vis: np.ndarray, integral: bool) -> np.ndarray:
+        """(B,) float32 exploration std for visit counts ``vis``: the reference's torch
+        expression, read from a table by visit count when the counts are known to be whole
+        numbers (``integral``; computed through torch, whose ``sqrt`` is not IEEE-exact)."""
+        c = self.config
+        if integral:
+            vi = vis.astype(np.intp)
+            if self._sigma_table is None or self._sigma_table.shape[0] <= self._visit_bound:
+                n = max(SIGMA_TABLE_MIN, 1 << (int(self._visit_bound) + 1).bit_length())
+                v = torch.arange(n, dtype=self.dtype)
+                self._sigma_table = (c.explore_std
+                                     / torch.sqrt(1.0 + v / c.explore_half_visits)).numpy()
+            return self._sigma_table[vi]
+        v = torch.from_numpy(vis)
+        return (c.explore_std / torch.sqrt(1.0 + v / c.explore_half_visits)).numpy()
+
+    def _kernel_setup(self, st: np.ndarray, k: _Kernel
+                      ) -> Tuple[np.ndarray, Optional[np.ndarray], np.ndarray]:
+        """Per decision, for the kernels: the noise positions (a view of ``noise_pos``), the
+        exploration std (None: no exploration) and the (B, Mx) plastic current; counts the
+        visit (in place, through NumPy views of the buffers)."""
+        c = self.config
+        B = st.shape[0]
+        if self._rows_cache.shape[0] != B:
+            self._rows_cache = np.arange(B)
+        rows = self._rows_cache
+        visits_t = self.visits
+        key = (visits_t.data_ptr(), visits_t._version, visits_t.shape)
+        vf = visits_t.numpy().reshape(-1)
+        if key != self._visits_key:          # changed by torch (load, fill): check the counts
+            self._visits_key = key
+            self._visits_integral = bool(vf.size == 0 or (np.array_equal(vf, np.floor(vf))
+                                                          and vf.min() >= 0))
+            self._visit_bound = float(vf.max()) if vf.size else 0.0
+        flat = rows * self.ns + st
+        vis = vf[flat]
+        explore = self.explore and c.explore_std > 0
+        sigma = self._sigma(vis, self._visits_integral) if explore else None
+        vf[flat] = vis + 1
+        self._visit_bound += 1               # NumPy writes leave the version alone
+        P = np.zeros((B, k.Mx), dtype=np.float32)
+        for name, sign, syn, cols in k.plastic:
+            weight = self.plastic[name].weight.numpy()
+            w = weight.reshape(-1)[(rows * weight.shape[1])[:, None] + syn[st]]
+            P[:, cols] = w if sign == EXCITATORY else w * np.float32(sign)
+        return self.noise_pos.numpy(), sigma, P
+
+    def _kernel_noise(self, k: _Kernel, pos: np.ndarray, sigma: np.ndarray, t0: int, n: int
+                      ) -> np.ndarray:
+        """(n, B', na) exploration noise of steps t0..t0+n-1 for the networks of ``pos`` /
+        ``sigma``: table value * std (float32, as the reference)."""
+        na = self.na
+        start = pos + t0 * na
+        if int(start.max()) + n * na <= NOISE_TABLE_SIZE:   # each window one contiguous row
+            vals = np.lib.stride_tricks.sliding_window_view(k.table, n * na)[start]
+        else:
+            vals = np.take(k.table, start[:, None] + np.arange(n * na), mode="wrap")
+        vals *= sigma[:, None]
+        return vals.reshape(pos.shape[0], n, na).transpose(1, 0, 2)
+
+    def _kernel_currents(self, k: _Kernel, pos: np.ndarray, sigma: Optional[np.ndarray],
+                         t0: int, n: int) -> np.ndarray:
+        """(n, B', Mx) constant current plus exploration noise of steps t0..t0+n-1 (the
+        constant current is 0 on the noise columns: 0 + noise, as the reference)."""
+        Cn = np.empty((n, pos.shape[0], k.Mx), dtype=np.float32)
+        Cn[...] = k.C0
+        if sigma is not None:
+            na = self.na
+            np.add(Cn[:, :, :na], self._kernel_noise(k, pos, sigma, t0, n), out=Cn[:, :, :na])
+        return Cn
+
+    def _kernel_readout(self, k: _Kernel, R: np.ndarray, first: np.ndarray,
+                        pos: np.ndarray) -> _KernelRun:
+        """Readout of the kernel's raster ``R`` (n_run, B, Mx) given each network's first
+        step with a PM spike (``first``, -1: silent), as the reference's; advances the noise
+        positions."""
+        c = self.config
+        n_run, B = R.shape[0], R.shape[1]
+        fired = first >= 0
+        cand = R[np.maximum(first, 0), np.arange(B), k.pm].astype(np.float32)
+        cand[~fired] = 0
+        vals = torch.from_numpy(np.take(k.table, pos[:, None] + k.tie_offsets, mode="wrap"))
+        ties = (TIE_BREAK_SCALE * torch.special.ndtr(vals)).numpy()   # as the reference
+        action = np.argmax(cand + ties, axis=1)
+        steps = np.where(fired, np.minimum(first + 1 + c.feedback_steps, n_run), n_run)
+        pos += self.noise_window
+        pos %= NOISE_TABLE_SIZE
+        return _KernelRun(R, action, steps, ~fired)
+
+    def _run_kernel(self, st: np.ndarray, k: _Kernel) -> _KernelRun:
+        """One decision through the kernel (:class:`_Kernel`).
+
+        Small batches run in NumPy, every network until the batch's decision is over (the
+        reference's stop, so the raster equals the reference's on every step). From
+        ``FAST_COMPACT_MIN_BATCH`` networks on, torch operations (the reference's own neuron
+        operations, :func:`lif_step_`, on several threads) run the batch in place and a
+        network whose decision is over (``first + 1 + feedback_steps`` steps run, ``first``
+        its first PM spike) is dropped once ``FAST_COMPACT_FRACTION`` of the running batch is
+        over (its later raster entries stay 0); below ``FAST_TAIL_BATCH`` running networks
+        the rest continues in NumPy. Either way the decision ends on the reference's step."""
+        B, T, Mx = st.shape[0], self.horizon, k.Mx
+        pos, sigma, P = self._kernel_setup(st, k)
+        R = np.zeros((T, B, Mx), dtype=bool)
+        first = np.full(B, -1, dtype=np.int64)
+        v = np.zeros((B, Mx), dtype=np.float32)
+        if B < FAST_COMPACT_MIN_BATCH:
+            n_run = self._np_loop(k, R, 0, None, v, None, first, P, pos, sigma, False, [])
+            return self._kernel_readout(k, R[:n_run], first, pos)
+        phases: List[Tuple[int, Optional[np.ndarray]]] = [(0, None)]
+        n_run = self._torch_loop(k, R, v, first, P, pos, sigma, phases)
+        return self._kernel_readout(k, R[:n_run], first, pos)._replace(
+            post_events=self._post_events(k, R, phases, n_run))
+
+    def _post_events(self, k: _Kernel, R: np.ndarray,
+                     phases: List[Tuple[int, Optional[np.ndarray]]], n_run: int) -> np.ndarray:
+        """(3, n) (step, network, synapse) of the spikes the learning rule reads, searched
+        only where networks ran: ``phases`` lists (first step, running rows or None: all) of
+        each stretch between two compactions."""
+        cols = k.post_slice if k.post_slice is not None else k.post_cols
+        out = []
+        bounds = [p[0] for p in phases[1:]] + [n_run]
+        for (t0, rows), t1 in zip(phases, bounds):
+            if t1 <= t0:
+                continue
+            sub = R[t0:t1, :, cols]
+            sub = np.ascontiguousarray(sub) if rows is None else sub[:, rows]
+            t, b, j = np.unravel_index(np.flatnonzero(sub), sub.shape)  # faster than nonzero
+            out.append(np.stack([t + t0, b if rows is None else rows[b], j]))
+        return np.concatenate(out, 1) if out else np.zeros((3, 0), dtype=np.int64)
+
+    def _np_loop(self, k: _Kernel, R: np.ndarray, t0: int, idx: Optional[np.ndarray],
+                 v: np.ndarray, prev: Optional[np.ndarray], first: np.ndarray, P: np.ndarray,
+                 pos: np.ndarray, sigma: Optional[np.ndarray], compact: bool,
+                 phases: List[Tuple[int, Optional[np.ndarray]]]) -> int:
+        """Steps t0.. of the kernel in NumPy for the running rows ``idx`` of ``R`` (None:
+        all), from membranes ``v`` and the previous step's spikes ``prev`` (arrays of the
+        running rows; ``first``, ``P``, ``pos`` and ``sigma`` too). ``compact``: drop the
+        networks whose decision is over (each compaction appended to ``phases`` as (next
+        step, running rows)), else run all to the batch's stop. Returns n_run."""
+        c = self.config
+        T, Mx = self.horizon, k.Mx
+        pm, dl_on, groups, step, Wx = k.pm, k.dl_on, k.groups, k.lif.step, k.Wx
+        m, fb = self.min_pm_step, c.feedback_steps
+        nb = v.shape[0]
+        s32 = np.empty((nb, Mx), dtype=np.float32)
+        s64 = np.empty((nb, Mx), dtype=np.float64)
+        cur = np.empty((nb, Mx), dtype=np.float32)
+        acc = np.empty((nb, Mx), dtype=np.float32)
+        spk = np.empty((nb, Mx), dtype=bool)
+        Cn = self._kernel_currents(k, pos, sigma, t0, T - t0 if not compact
+                                   else min(T - t0, FAST_KERNEL_CHUNK_STEPS))
+        c_t0 = t0
+        decided = first >= 0
+        stop_at = T
+        for t in range(t0, T):
+            kk = t - c_t0
+            if kk >= Cn.shape[0]:
+                Cn = self._kernel_currents(k, pos, sigma, t, min(T - t, FAST_KERNEL_CHUNK_STEPS))
+                c_t0, kk = t, 0
+            out = R[t] if idx is None else spk
+            if prev is None:
+                step(v, Cn[kk], out, s32, s64)
+            else:
+                np.matmul(prev, Wx, out=acc)
+                for j0, j1, pc, lut in groups:
+                    if j1 == j0 + 1:
+                        acc[:, j0] = lut[acc[:, pc].astype(np.intp)]
+                    else:
+                        acc[:, j0:j1] = lut[acc[:, pc].astype(np.intp)][:, None]
+                np.add(acc, Cn[kk], out=cur)
+                if dl_on[t - 1]:
+                    np.add(cur, P, out=cur)
+                step(v, cur, out, s32, s64)
+            if idx is not None:
+                _put_rows(R[t], idx, out)
+            prev = out
+            if t < m:
+                continue
+            if not compact:
+                if np.count_nonzero(out[:, pm]):          # rare: a PM spike on this step
+                    fired = k.pm_any(out)
+                    np.copyto(first, t, where=fired & (first < 0))
+                    if stop_at == T:
+                        decided |= fired
+                        if decided.all():
+                            stop_at = min(T, t + 1 + fb)
+                if t + 1 >= stop_at:
+                    return t + 1
+                continue
+            if np.count_nonzero(out[:, pm]):
+                sub = first if idx is None else first[idx]
+                np.copyto(sub, t, where=k.pm_any(out) & (sub < 0))
+                if idx is not None:
+                    first[idx] = sub
+            sub = first if idx is None else first[idx]
+            over = (sub >= 0) & (sub <= t - fb)           # first + 1 + fb <= t + 1
+            n_over = int(np.count_nonzero(over))
+            if n_over == nb:
+                return t + 1
+            if n_over >= FAST_COMPACT_FRACTION * nb and t + 1 < T:
+                keep = np.nonzero(~over)[0]
+                idx = keep if idx is None else idx[keep]
+                phases.append((t + 1, idx))
+                nb = keep.shape[0]
+                v, P, prev = v[keep], P[keep], out[keep]
+                pos, Cn = pos[keep], Cn[:, keep]
+                sigma = None if sigma is None else sigma[keep]
+                s32 = np.empty((nb, Mx), dtype=np.float32)
+                s64 = np.empty((nb, Mx), dtype=np.float64)
+                cur = np.empty((nb, Mx), dtype=np.float32)
+                acc = np.empty((nb, Mx), dtype=np.float32)
+                spk = np.empty((nb, Mx), dtype=bool)
+        return T
+
+    def _torch_loop(self, k: _Kernel, R: np.ndarray, v_np: np.ndarray, first: np.ndarray,
+                    P_np: np.ndarray, pos: np.ndarray, sigma: Optional[np.ndarray],
+                    phases: List[Tuple[int, Optional[np.ndarray]]]) -> int:
+        """The large-batch steps of :meth:`_run_kernel`: float arithmetic in torch (the
+        reference's neuron operations, :func:`lif_step_split_`), bool bookkeeping in NumPy, on
+        shared memory; hands the tail over to :meth:`_np_loop`. Returns n_run."""
+        c = self.config
+        T, Mx, na = self.horizon, k.Mx, self.na
+        B = R.shape[1]
+        lif_p = self.neurons.params
+        Wx, groups = k.Wx_t, k.groups_t
+        v, P = torch.from_numpy(v_np), torch.from_numpy(P_np)
+        s = torch.zeros(B, Mx)                        # previous step's spikes, 0/1
+        cur, acc, keep = torch.empty(B, Mx), torch.empty(B, Mx), torch.empty(B, Mx)
+        spk = np.empty((B, Mx), dtype=bool)
+        dl_on = k.dl_on
+        m, fb = self.min_pm_step, c.feedback_steps
+        idx: Optional[np.ndarray] = None              # running rows (None: all)
+        first_r = first                               # first of the running rows
+        undecided = np.ones(B, dtype=bool)
+        n_decided = [0] * T                           # running networks decided by step t
+        C0 = k.C0_t.expand(B, Mx).contiguous()        # (a broadcast add is far slower)
+        NZ = torch.empty(0)
+        c_t0 = 0
+        for t in range(T):
+            kk = t - c_t0
+            if sigma is not None and kk >= NZ.shape[0]:
+                NZ = torch.from_numpy(np.ascontiguousarray(self._kernel_noise(
+                    k, pos, sigma, t, min(T - t, FAST_KERNEL_CHUNK_STEPS))))
+                c_t0, kk = t, 0
+            if t == 0:
+                acc.zero_()
+            else:
+                torch.mm(s, Wx, out=acc)
+                for j0, j1, pc, lut in groups:
+                    acc[:, j0:j1] = lut[acc[:, pc].long()].unsqueeze(1)
+            torch.add(acc, C0, out=cur)                   # acc + 0 is exact on the noise
+            if sigma is not None:                         # columns: acc + noise, one rounding
+                cur[:, :na].add_(NZ[kk])
+            if t > 0 and dl_on[t - 1]:
+                cur.add_(P)
+            out = R[t] if idx is None else spk
+            lif_step_split_(v, cur, lif_p, out, s, keep)
+            if idx is not None:
+                _put_rows(R[t], idx, out)
+            if t < m:
+                continue
+            newly = k.pm_any(out)
+            newly &= undecided
+            np.copyto(first_r, t, where=newly)
+            undecided ^= newly
+            n_decided[t] = n_decided[t - 1] + int(np.count_nonzero(newly))
+            n_over = n_decided[t - fb] if t - fb >= m else 0   # first + 1 + fb <= t + 1
+            nb = undecided.shape[0]
+            if n_over == nb:
+                if idx is not None:
+                    first[idx] = first_r
+                return t + 1
+            if n_over >= FAST_COMPACT_FRACTION * nb and t + 1 < T:
+                over = (first_r >= 0) & (first_r <= t - fb)
+                if idx is not None:
+                    first[idx] = first_r
+                keep_rows = np.nonzero(~over)[0]
+                idx = keep_rows if idx is None else idx[keep_rows]
+                phases.append((t + 1, idx))
+                kt = torch.from_numpy(keep_rows)
+                pos = pos[keep_rows]
+                if sigma is not None:
+                    sigma, NZ = sigma[keep_rows], NZ[:, kt]
+                C0 = C0[:idx.shape[0]]
+                v, s, P = v[kt], s[kt], P[kt]
+                first_r, undecided = first[idx], undecided[keep_rows]
+                dec = first_r[first_r >= 0]                # decided by each step, of the rest
+                n_decided = [0] * T
+                for tt in range(m, t + 1):
+                    n_decided[tt] = int(np.count_nonzero(dec <= tt))
+                if idx.shape[0] < FAST_TAIL_BATCH:        # per-operation cost dominates
+                    return self._np_loop(k, R, t + 1, idx, v.numpy(), s.numpy() > 0, first,
+                                         P.numpy(), pos, sigma, True, phases)
+                nb = idx.shape[0]
+                cur, acc, keep = torch.empty(nb, Mx), torch.empty(nb, Mx), torch.empty(nb, Mx)
+                spk = np.empty((nb, Mx), dtype=bool)
+        if idx is not None:
+            first[idx] = first_r
+        return T
+
+    def _forward_kernel(self, state, k: _Kernel) -> Decision:
+        """:meth:`forward` through the NumPy kernel."""
+        B = self.batch
+        if isinstance(state, torch.Tensor):
+            st = state.detach().cpu().numpy().astype(np.int64, copy=False)
+        else:
+            st = np.asarray(state, dtype=np.int64)
+        if st.shape != (B,):
+            raise ValueError(f"state must have shape ({B},); got {tuple(st.shape)}")
+        if int(st.min()) < 0 or int(st.max()) >= self.ns:
+            raise ValueError(f"state values must be in [0, {self.ns}); got {st.tolist()}")
+        run = self._run_kernel(st, k)
+        self.neurons.v = torch.zeros(0, dtype=self.dtype)   # not kept (decisions start at rest)
+        if run.post_events is not None:
+            ev = torch.from_numpy(run.post_events)
+            post = torch.sparse_coo_tensor(ev, torch.ones(ev.shape[1], dtype=torch.bool),
+                                           (run.raster.shape[0], B, len(k.post_cols)),
+                                           check_invariants=False)   # in range by construction
+        else:
+            post = torch.from_numpy(run.raster[:, :, k.post_slice] if k.post_slice is not None
+                                    else run.raster[:, :, k.post_cols])
+        return Decision(action=torch.from_numpy(run.action), steps=torch.from_numpy(run.steps),
+                        silent=torch.from_numpy(run.silent), state=torch.from_numpy(st),
+                        spikes=torch.from_numpy(run.raster),
+                        columns=torch.from_numpy(k.expand[st]), post=post)
+
     @torch.no_grad()
     def forward(self, state: torch.Tensor) -> Decision:
         """One decision of every network for its (B,) int64 input state."""
+        k = self._kernel()
+        if k is not None:
+            return self._forward_kernel(state, k)
         c = self.config
         B, na = self.batch, self.na
         state = torch.as_tensor(state, dtype=torch.int64, device=self.bias.device)
@@ -442,7 +866,7 @@ class BDMSNN(nn.Module):
             silent = counts.sum(1) == 0
             steps = torch.full((B,), n_run, dtype=torch.int64, device=state.device)
         self.noise_pos = (pos + self.noise_window) % NOISE_TABLE_SIZE
-        return Decision(action=action, steps=steps, silent=silent, state=state, raster=raster)
+        return Decision(action=action, steps=steps, silent=silent, state=state, spikes=raster)
 
     def _noisy_currents(self, I_const: torch.Tensor, noise: Optional[torch.Tensor],
                         noise_cols: Optional[torch.Tensor], t0: int, n: int) -> torch.Tensor:
@@ -675,3 +1099,279 @@ class BDMSNN(nn.Module):
     def weights(self) -> Dict[str, torch.Tensor]:
         """Plastic weights (B, ns, na) by projection name (magnitudes)."""
         return {name: p.weight.view(-1, self.ns, self.na) for name, p in self.plastic.items()}
+
+
+class _Kernel:
+    """The fast kernel of :class:`BDMSNN` (first-spike readout, float32, CPU): the
+    sub-network that can matter for the current state, simulated with few operations per
+    step (NumPy for small batches, torch arithmetic for large ones); the same spikes,
+    decisions, steps and silent flags as the reference.
+
+    *Sub-network.* For input state s only the DLPFC neuron s fires (its train is the same for
+    every network and decision, :meth:`BDMSNN._dlpfc_trains`); so only StrD1/StrD2 (s, a)
+    receive plastic input, and the striatal neurons of the other states (which only see the
+    PM efference copy and their own lateral inhibition) all follow one trajectory per action.
+    The kernel's M columns are: StrD1 (s, a), StrD2 (s, a), "StrD1 of another state" (a),
+    "StrD2 of another state" (a), DLPFC s, then STN .. PM, where neurons of one population
+    with the same inputs and bias (the two STN neurons) share a column: M = 18 for ns = 9,
+    na = 2, against 55 neurons. The lumping is checked to be exact on the network's own
+    weight matrix for every state (each member of a column receives the same summed input
+    from every column), else the kernel is not used (``reason`` says why).
+
+    *Same floating-point numbers.* The reference's current is ``C + s @ W`` (torch forms the
+    product's sum first, in ascending pre-synaptic order, then adds ``C``), then the plastic
+    current. A target neuron whose partial sums of input weights are all exact (at most two
+    terms can be active, or every weight is a multiple of one power of two and their total
+    fits float32's 24-bit significand) gets the same current from any summation order, so the
+    lumped product is used. The others (STN: 1.5 - 0.2 - 0.2 depends on the order) read
+    their summed input from a table computed in the reference's order, indexed by the spike
+    pattern of their sources (an extra "pattern" column of the product with weights 1, 2, 4,
+    ...; Mx = M + tables columns in all). Membranes: :class:`~snnctl.snn.lif.NumpyLIF` (small
+    batches) or the reference's own torch operations (:func:`~snnctl.snn.lif.lif_step_split_`).
+    Noise, exploration std and tie-breaks: the reference's tables and float32 operations (the
+    std goes through torch once per visit count, the tie-break through torch's ``ndtr`` per
+    decision, because torch's ``sqrt`` and ``ndtr`` are not IEEE-exact; both are elementwise,
+    so the same values at any position). Each network's first PM spike is read
+    from ``min_pm_step`` on, where the reference looks for its stop; the construction checks
+    that no PM spike can come earlier.
+    """
+
+    def __init__(self, net: "BDMSNN"):
+        c = net.config
+        ns, na = net.ns, net.na
+        sl = net.slices
+        W32 = net.fixed_weights().detach().cpu().numpy().astype(np.float32)
+        W64 = W32.astype(np.float64)
+        N = net.n_neurons
+        self.ns, self.na, self.N = ns, na, N
+        self.ok = False
+        self.reason = ""
+        # Columns and their members (full neuron indices) for each state.
+        d1, d2 = sl["StrD1"].start, sl["StrD2"].start
+        if sl["STN"].start != sl["StrD2"].stop or sl["DLPFC"].start != 0:
+            self.reason = "population order"
+            return
+        # STN .. PM: neurons of one population with the same inputs and bias share a column.
+        bias_all = net.bias.detach().cpu().numpy()
+        rest: List[List[int]] = []
+        for name in list(sl)[3:]:
+            for n in range(sl[name].start, sl[name].stop):
+                if rest and rest[-1][0] >= sl[name].start and bias_all[n] == bias_all[rest[-1][0]] \
+                        and np.array_equal(W32[:, n], W32[:, rest[-1][0]]):
+                    rest[-1].append(n)
+                else:
+                    rest.append([n])
+        M = 4 * na + 1 + len(rest)
+        self.M = M
+        self.dl_col = 4 * na
+        members: List[List[List[int]]] = []
+        for s in range(ns):
+            cols = [[d1 + s * na + a] for a in range(na)]
+            cols += [[d2 + s * na + a] for a in range(na)]
+            cols += [[d1 + o * na + a for o in range(ns) if o != s] for a in range(na)]
+            cols += [[d2 + o * na + a for o in range(ns) if o != s] for a in range(na)]
+            cols += [[sl["DLPFC"].start + s]]
+            cols += [list(r) for r in rest]
+            members.append(cols)
+        expand = np.full((ns, N), M, dtype=np.int64)         # M: a neuron that never fires
+        for s in range(ns):
+            for j, mem in enumerate(members[s]):
+                expand[s, mem] = j
+        self.expand = expand
+        # Lumped weights (identical for every state) and the exact-lumping check.
+        Wr = None
+        for s in range(ns):
+            cols = members[s]
+            Ws = np.zeros((M, M))
+            for j, mem in enumerate(cols):
+                if not mem:
+                    continue
+                for i, src in enumerate(cols):
+                    if not src:
+                        continue
+                    sums = W64[np.ix_(src, mem)].sum(0)          # per member of column j
+                    if np.any(sums != sums[0]):
+                        self.reason = "inexact lumping"
+                        return
+                    Ws[i, j] = sums[0]
+            if Wr is None:
+                Wr = Ws
+            elif not np.array_equal(Wr, Ws):
+                self.reason = "state-dependent lumped weights"
+                return
+        bias = net.bias.detach().cpu().numpy().astype(np.float32)
+        C0 = np.zeros(M, dtype=np.float32)
+        for j, mem in enumerate(members[0]):
+            if mem:
+                b = bias[mem]
+                if np.any(b != b[0]):
+                    self.reason = "bias differs within a column"
+                    return
+                C0[j] = b[0]
+        C0[self.dl_col] = np.float32(bias[0] + np.float32(c.input_current))
+        if np.any(C0[:na] != 0):
+            self.reason = "noise columns carry a constant current"
+            return
+        self.C0 = C0
+        # Summation order: exact columns, and tables for the others.
+        groups = []                                           # (j0, j1, sources, lut)
+        for j in range(M):
+            lut0, srcs0, need = None, None, False
+            for s in range(ns):
+                for t in members[s][j]:
+                    terms = [W32[k, t] for k in range(N) if W32[k, t] != 0 and expand[s, k] != M]
+                    if not (len(terms) <= 2 or _exact_sums(terms, FLOAT32_SIGNIFICAND_BITS)):
+                        need = True
+            if not need:
+                continue
+            for s in range(ns):
+                for t in members[s][j]:
+                    terms = [(k, W32[k, t]) for k in range(N)
+                             if W32[k, t] != 0 and expand[s, k] != M]
+                    srcs = sorted({int(expand[s, k]) for k, _ in terms})
+                    if len(srcs) > FAST_PATTERN_BITS:
+                        self.reason = "order-dependent input from too many columns"
+                        return
+                    lut = np.zeros(1 << len(srcs), dtype=np.float32)
+                    for p in range(1 << len(srcs)):
+                        on = {srcs[i] for i in range(len(srcs)) if p >> i & 1}
+                        acc = np.float32(0)
+                        for k, w in terms:                   # ascending pre index
+                            if int(expand[s, k]) in on:
+                                acc = np.float32(acc + w)
+                        lut[p] = acc
+                    if lut0 is None:
+                        lut0, srcs0 = lut, srcs
+                    elif srcs != srcs0 or not np.array_equal(lut, lut0):
+                        self.reason = "order-dependent input differs between members"
+                        return
+            if groups and groups[-1][1] == j and groups[-1][2] == srcs0 \
+                    and np.array_equal(groups[-1][3], lut0):
+                groups[-1] = (groups[-1][0], j + 1, srcs0, lut0)
+            else:
+                groups.append((j, j + 1, srcs0, lut0))
+        # The product's extra "pattern" columns (one per table) are simulated as neurons that
+        # nothing reads (zero rows): every per-step array has Mx = M + tables columns.
+        Mx = M + len(groups)
+        self.Mx = Mx
+        Wx = np.zeros((Mx, Mx), dtype=np.float32)
+        Wx[:M, :M] = Wr.astype(np.float32)
+        for g, (j0, j1, srcs, _) in enumerate(groups):
+            Wx[:, j0:j1] = 0
+            for i, src in enumerate(srcs):
+                Wx[src, M + g] = float(1 << i)
+        self.Wx = Wx
+        self.groups = [(j0, j1, M + g, lut) for g, (j0, j1, _, lut) in enumerate(groups)]
+        expand[expand == M] = Mx
+        C0 = np.concatenate([C0, np.zeros(len(groups), dtype=np.float32)])
+        self.C0 = C0
+        # Plastic projections: DLPFC s -> the state's own striatal columns.
+        self.plastic = []
+        post_cols = []
+        for name, proj in net.plastic.items():
+            spec = net.specs[name]
+            if spec.source != "DLPFC":
+                self.reason = "plastic projection not from DLPFC"
+                return
+            pre = proj.pre_idx.cpu().numpy()
+            post = proj.post_idx.cpu().numpy() + sl[spec.target].start
+            syn = []
+            cols = None
+            for s in range(ns):
+                k = np.nonzero(pre == s)[0]
+                cs = expand[s, post[k]]
+                if cols is None:
+                    cols = cs
+                if not np.array_equal(cs, cols) or np.any(cs >= 2 * na) \
+                        or len(set(cs.tolist())) != len(cs):
+                    self.reason = "plastic targets outside the state's columns"
+                    return
+                syn.append(k)
+            c0 = int(cols[0])
+            sel = (slice(c0, c0 + len(cols)) if np.array_equal(cols, np.arange(c0, c0 + len(cols)))
+                   else cols)
+            self.plastic.append((name, proj.sign, np.stack(syn), sel))
+            post_cols.extend(cols.tolist())
+        self.post_cols = np.asarray(post_cols, dtype=np.int64)
+        self.post_slice = (slice(int(self.post_cols[0]), int(self.post_cols[-1]) + 1)
+                           if np.array_equal(self.post_cols, np.arange(self.post_cols[0],
+                                             self.post_cols[0] + len(self.post_cols)))
+                           else None)
+        pm_cols = expand[0, sl["PM"].start:sl["PM"].stop]
+        if not np.array_equal(pm_cols, np.arange(pm_cols[0], pm_cols[0] + na)):
+            self.reason = "PM columns"
+            return
+        self.pm = slice(int(pm_cols[0]), int(pm_cols[0]) + na)
+        self._pm_cols = [int(x) for x in pm_cols]
+        # The kernel reads each network's first PM spike from min_pm_step on (where the
+        # reference looks for its stop); check that no PM spike can come earlier: without
+        # excitatory input a neuron stays at or below max(v_rest, v_reset) <= threshold, and
+        # the PM's excitatory inputs are at least min_pm_step projections from any neuron
+        # that can fire on its own (input, positive bias or exploration noise).
+        p = net.neurons.params
+        if max(p.v_rest, p.v_reset) > p.threshold:
+            self.reason = "neurons fire without input"
+            return
+        spont = {"DLPFC", "StrD1"} | {q.name for q in POPULATIONS
+                                      if q.bias_field and getattr(c, q.bias_field) > 0}
+        dist = {q: 0 for q in spont}
+        frontier = sorted(spont)
+        while frontier:
+            nxt = []
+            for q in frontier:
+                for spec in PROJECTIONS:
+                    if spec.source == q and spec.sign == EXCITATORY and spec.target not in dist:
+                        dist[spec.target] = dist[q] + 1
+                        nxt.append(spec.target)
+            frontier = nxt
+        if dist.get("PM", net.min_pm_step) < net.min_pm_step:
+            self.reason = "PM can fire before min_pm_step"
+            return
+        self.lif = NumpyLIF(p)
+        self.ok = True
+
+    def pm_any(self, spikes: np.ndarray) -> np.ndarray:
+        """(B,) bool: any PM spike in the (B, Mx) spikes (an OR of the columns: several
+        times faster than ``any`` over a strided slice)."""
+        out = spikes[:, self._pm_cols[0]].copy()
+        for col in self._pm_cols[1:]:
+            out |= spikes[:, col]
+        return out
+
+
+def _put_rows(dest: np.ndarray, idx: np.ndarray, rows: np.ndarray) -> None:
+    """``dest[idx] = rows`` for C-contiguous 2-D bool arrays, each row moved as one element
+    (several times faster than NumPy's row-wise fancy assignment of short rows)."""
+    row = np.dtype((np.void, dest.shape[1]))
+    np.put(dest.view(row)[:, 0], idx, np.ascontiguousarray(rows).view(row)[:, 0])
+
+
+def _exact_sums(weights: Sequence[float], mant: int) -> bool:
+    """Every partial sum of ``weights`` (float32 values) is exactly representable with a
+    ``mant``-bit significand: all are integer multiples of one power of two 2**e and their
+    total magnitude is at most 2**(mant + e)."""
+    e = None
+    total = 0.0
+    for w in weights:
+        m, x = math.frexp(float(w))          # w = m * 2**x, 0.5 <= |m| < 1, 53-bit m
+        k = 0
+        mm = abs(m) * (1 << 53)
+        while mm % 2 == 0 and k < 53:
+            mm //= 2
+            k += 1
+        low = x - 53 + k                     # exponent of the lowest set bit
+        e = low if e is None else min(e, low)
+        total += abs(float(w))
+    return e is None or total <= 2.0 ** (mant + e)
+
+
+class _KernelRun(NamedTuple):
+    """Raw result of :meth:`BDMSNN._run_kernel` (NumPy arrays)."""
+
+    raster: np.ndarray
+    """(n_run, B, M) bool spikes of the kernel's columns."""
+    action: np.ndarray
+    steps: np.ndarray
+    silent: np.ndarray
+    post_events: Optional[np.ndarray] = None
+    """(3, n) (step, network, synapse) of the rule's spikes (large batches), else None."""

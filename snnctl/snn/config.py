@@ -17,7 +17,7 @@ from .lif import LIFParams
 
 RULES = ("snnctl", "braincog")
 READOUTS = ("first_spike", "count")
-BASELINES = ("state", "none")
+BASELINES = ("state", "none", "td")
 STATE_SPACES = (9, 10)
 DTYPES = ("float32", "float64")
 
@@ -131,11 +131,19 @@ class BDMSNNConfig:
     """Dopamine decay time constant, in decisions (d <- d*exp(-1/tau) + release)."""
     learning_rate: float = 0.02
     """eta in dw = eta * d * c (D1 sign +, D2 sign -)."""
-    baseline: str = "state"
-    """Dopamine release = reward - baseline: "state" (a running reward average per network and
-    state, a reward-prediction error) or "none" (release = reward)."""
+    baseline: str = "td"
+    """Dopamine release: "state": reward - a running reward average per network and state (a
+    one-step reward-prediction error); "td": the temporal-difference error of a per-state
+    critic, (1 - td_discount) * reward + td_discount * V(s') - V(s), so that reaching a state
+    from which more reward follows is itself rewarding (delivered when s' is known: at the
+    next decision, or at once with V(s') = 0 when the episode terminates); "none": release =
+    reward."""
     baseline_rate: float = 0.05
-    """Update rate of the per-state reward average."""
+    """Update rate of the per-state reward average ("state") or of the critic V ("td":
+    V(s) <- V(s) + rate * TD error)."""
+    td_discount: float = 0.9
+    """"td": discount gamma per decision of the critic (V is in reward units: the
+    (1 - gamma)-weighted discounted sum of future rewards)."""
     # --- learning: braincog rule -------------------------------------------------------------
     braincog_trace_decay: float = 0.99
     """Reference: pre-synaptic trace x <- 0.99*x + pre, per step."""
@@ -189,7 +197,8 @@ class BDMSNNConfig:
         if not self.w_min <= self.w_d2_init <= self.w_d2_max:
             raise ValueError(f"w_d2_init={self.w_d2_init!r} must be in [w_min, w_d2_max]="
                              f"[{self.w_min!r}, {self.w_d2_max!r}]")
-        for name in ("baseline_rate", "braincog_trace_decay", "braincog_elig_decay"):
+        for name in ("baseline_rate", "td_discount", "braincog_trace_decay",
+                     "braincog_elig_decay"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be in [0, 1]")
         if not isinstance(self.learn, bool):

@@ -21,9 +21,15 @@ Rules:
   stdp = A+ * x_pre (*) post - A- * pre (*) x_post(previous step);
   the STDP traces start from zero with every decision (the neurons do too);
   eligibility c <- c*exp(-dt/tau_c) + stdp, every step, carried across decisions;
-  at a reward r: dopamine d <- d*exp(-1/tau_d) + (r - baseline), with the baseline a running
-  reward average per network and state (a reward-prediction error; ``baseline="none"``:
-  release = r); dw = eta * sign * d * c, bounded to [w_min, w_max].
+  dopamine d <- d*exp(-1/tau_d) + release, dw = eta * sign * d * c, bounded to
+  [w_min, w_max]. The release is a reward-prediction error. Default (``baseline="td"``): the
+  temporal-difference error of a per-network, per-state critic V (the striatum's value, as
+  in actor-critic models of the basal ganglia), delta = (1-g)*r + g*V(s') - V(s),
+  V(s) <- V(s) + rate*delta; the reward of a decision waits (``pending_reward``) until the
+  next decision names s' (the forward pre-hook settles it before that decision runs, so it
+  meets the eligibility of the decision that earned it) or, when the episode terminated, is
+  settled at once with V(s') = 0. ``baseline="state"``: r - a running reward average of
+  the state (a one-step prediction error); ``"none"``: r.
 * ``braincog`` (:class:`BraincogRSTDP`, the reference's rule, fixed): x <- 0.99*x + pre;
   e <- 0.8*e + outer(x, post) (potentiation only), reset every decision; at a reward r:
   R = 1 except R = r on the synapses (s, chosen a); dW = sign * R (*) e; on the row of state s
@@ -39,6 +45,7 @@ from __future__ import annotations
 import math
 from typing import Dict, List, Optional, Tuple
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -104,6 +111,9 @@ class RSTDPRule(nn.Module):
         self.register_buffer("last_state", torch.zeros(batch, dtype=torch.int64, device=dev))
         self.register_buffer("last_action", torch.zeros(batch, dtype=torch.int64, device=dev))
         self.register_buffer("has_decision", torch.zeros(batch, dtype=torch.bool, device=dev))
+        # A reward waiting for the next state (baseline "td": the TD error needs V(s')).
+        self.register_buffer("pending_reward", torch.zeros(batch, dtype=dt, device=dev))
+        self.register_buffer("has_pending", torch.zeros(batch, dtype=torch.bool, device=dev))
 
     def resize(self, batch: int) -> None:
         """Fresh rule state for ``batch`` networks."""
@@ -132,6 +142,10 @@ class RSTDPRule(nn.Module):
     def _on_decision_start(self, module, inputs) -> None:
         for lst in self._pre.values():
             lst.clear()
+        if bool(self.has_pending.any()):
+            # The state of this decision is the s' of the pending reward's decision.
+            state = torch.as_tensor(inputs[0], dtype=torch.int64, device=self.dopamine.device)
+            self._settle(self.has_pending, state.reshape(-1))
 
     def _active_synapses(self) -> Optional[torch.Tensor]:
         """(ns, k) indices into ``elig`` of the synapses whose pre-synaptic neuron is the
@@ -160,10 +174,20 @@ class RSTDPRule(nn.Module):
 
     @torch.no_grad()
     def _on_decision_end(self, module, inputs, out: Decision) -> None:
+        active = self._active_synapses()
+        if out.post is not None and active is not None and self.elig.device.type == "cpu":
+            # The network's kernel hands over exactly the spikes the rule reads: the
+            # post-synaptic neurons of the input state's synapses, in the order of ``active``
+            # (projections in order, then synapses); their arrivals are the DLPFC train.
+            st = out.state.numpy()
+            self._accumulate_shared(self._arrival_train(self.network.horizon), out.post,
+                                    out.steps, torch.from_numpy(active.numpy()[st]))
+            self.last_state.numpy()[:] = st
+            self.last_action.numpy()[:] = out.action.numpy()
+            self.has_decision.numpy()[:] = True
+            return
         raster = out.raster
         T, B = raster.shape[0], raster.shape[1]
-        valid = (self._arange(T)[:, None] < out.steps[None, :]).to(raster.dtype)[..., None]
-        active = self._active_synapses()
         if active is not None:
             # Only the current state's synapses have arrivals, all of them the DLPFC train.
             syn = active[out.state]                                       # (B, k)
@@ -198,6 +222,40 @@ class RSTDPRule(nn.Module):
         0 there); the others had none. ``post``: (T, B, k) unmasked spikes of synapses
         ``syn`` (B, k). Equal to :meth:`_accumulate` up to floating-point rounding."""
         raise NotImplementedError
+
+    def _shared_G(self, pre: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
+        """(T, B) G with delta[b, j] = sum_t post[t, b, j] G[t, b] for arrivals ``pre`` (T,)
+        shared by every synapse, for networks that ran ``steps`` (B,) steps."""
+        raise NotImplementedError
+
+    def _shared_delta(self, pre: torch.Tensor, post: torch.Tensor, steps: torch.Tensor
+                      ) -> torch.Tensor:
+        """(B, k) delta[b, j] = sum_t post[t, b, j] G[t, b] (:meth:`_shared_G`) for the
+        (T', B, k) spikes ``post`` (0/1 or bool, T' <= T steps; dense, or sparse COO holding
+        the spikes' coordinates). On the CPU G depends on a
+        network only through its ``steps``, so it is read from a table of every step count
+        (computed once per arrival train) at the post spikes and summed per synapse with
+        NumPy (a few operations, for any batch; float64 sums)."""
+        Tp = post.shape[0]
+        if post.device.type != "cpu":
+            G = self._shared_G(pre, steps)[:Tp]
+            return torch.einsum("tb,tbj->bj", G, post.to(G.dtype))
+        key = (pre.data_ptr(), pre.shape[0], self.dopamine.dtype)
+        cache = self.__dict__.get("_G_tables")
+        if cache is None or cache[0] != key:
+            n = torch.arange(pre.shape[0] + 1, device=pre.device)
+            cache = (key, self._shared_G(pre, n).T.contiguous().numpy())   # (T + 1, T)
+            self.__dict__["_G_tables"] = cache
+        G = cache[1]
+        B, k = post.shape[1], post.shape[2]
+        if post.is_sparse:                                   # the spikes' coordinates
+            t, b, j = post._indices().numpy()
+        else:   # the (few) post spikes, found in a (B, T' * k) copy (faster than strided)
+            flat = np.flatnonzero(post.numpy().transpose(1, 0, 2).reshape(B, Tp * k))
+            b, r = np.divmod(flat, Tp * k)
+            t, j = np.divmod(r, k)
+        delta = np.bincount(b * k + j, weights=G[steps.numpy()[b], t], minlength=B * k)
+        return torch.from_numpy(delta.reshape(B, k).astype(G.dtype))
 
     def _arange(self, T: int) -> torch.Tensor:
         if self._ar.numel() < T:
@@ -244,6 +302,7 @@ class RSTDPRule(nn.Module):
         self.elig[sel] = 0
         self.dopamine[sel] = 0
         self.has_decision[sel] = False
+        self.has_pending[sel] = False
         for lst in self._pre.values():
             lst.clear()
 
@@ -258,8 +317,16 @@ class RSTDPRule(nn.Module):
         active = self.has_decision if mask is None else (self.has_decision & mask)
         return r, active
 
-    def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None) -> None:
-        """Deliver reward ``r`` (B,) for the last decision; rows where ``mask`` is False skip."""
+    def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None,
+               terminal: Optional[torch.Tensor] = None) -> None:
+        """Deliver reward ``r`` (B,) for the last decision; rows where ``mask`` is False skip.
+
+        ``terminal`` (B,) bool: the reward ended the row's episode (no next state)."""
+        raise NotImplementedError
+
+    def _settle(self, rows: torch.Tensor, next_state: Optional[torch.Tensor]) -> None:
+        """Deliver the pending rewards of ``rows`` (B,) bool, given the next state (B,) of
+        each row (None: terminal, no next state)."""
         raise NotImplementedError
 
 
@@ -286,8 +353,7 @@ class SnnctlRSTDP(RSTDPRule):
         else:
             self.elig.scatter_add_(1, syn, delta)
 
-    @torch.no_grad()
-    def _accumulate_shared(self, pre, post, steps, syn) -> None:
+    def _shared_G(self, pre, steps):
         # delta[b, j] = sum_t w[t, b] (A+ x_pre[t] post[t, b, j] - A- pre[t] x_post_prev[t, b, j])
         #             = sum_k post[k, b, j] G[k, b],  G = w A+ x_pre - K-^T (w A- pre)
         c = self.config
@@ -298,24 +364,67 @@ class SnnctlRSTDP(RSTDPRule):
         x_pre = self._kernel(T, g_plus, True) @ pre                              # (T,)
         w = self._decision_weights(g_c, steps, T)                                # (T, B)
         G = w * (c.a_plus * x_pre)[:, None]
-        G.sub_(self._kernel(T, g_minus, False).T @ (w * (c.a_minus * pre)[:, None]))
-        delta = torch.einsum("tb,tbj->bj", G, post)
-        carry = self._powers(g_c, T + 2)[steps.clamp_max(T + 1)]
-        self.elig.mul_(carry[:, None]).scatter_add_(1, syn, delta)
+        return G.sub_(self._kernel(T, g_minus, False).T @ (w * (c.a_minus * pre)[:, None]))
 
     @torch.no_grad()
-    def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None) -> None:
+    def _accumulate_shared(self, pre, post, steps, syn) -> None:
         c = self.config
-        net = self.network
+        T = pre.shape[0]
+        g_c = math.exp(-c.dt_steps / c.tau_elig_steps)
+        delta = self._shared_delta(pre, post, steps)
+        carry = self._powers(g_c, T + 2)[steps.clamp_max(T + 1)]
+        if self.elig.device.type == "cpu":
+            e = self.elig.numpy()
+            e *= carry.numpy()[:, None]
+            e[np.arange(e.shape[0])[:, None], syn.numpy()] += delta.numpy()
+        else:
+            self.elig.mul_(carry[:, None]).scatter_add_(1, syn, delta)
+
+    @torch.no_grad()
+    def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None,
+               terminal: Optional[torch.Tensor] = None) -> None:
+        c = self.config
         r, active = self._reward_rows(r, mask)
-        act = active.to(r.dtype)
+        if c.baseline == "td":
+            # The TD error needs V(s'): kept until the next decision names s' (the forward
+            # pre-hook settles it), settled now with V(s') = 0 where the episode terminated.
+            self.pending_reward.copy_(torch.where(active, r, self.pending_reward))
+            self.has_pending |= active
+            if terminal is not None:
+                term = torch.as_tensor(terminal, dtype=torch.bool,
+                                       device=active.device).reshape(-1) & self.has_pending
+                if bool(term.any()):
+                    self._settle(term, None)
+            return
         rows = torch.arange(r.shape[0], device=r.device)
         if c.baseline == "state":
             b = self.baseline[rows, self.last_state]
             release = r - b
-            self.baseline[rows, self.last_state] = b + c.baseline_rate * (r - b) * act
+            self.baseline[rows, self.last_state] = b + c.baseline_rate * (r - b) * active.to(r.dtype)
         else:
             release = r
+        self._release(release, active)
+
+    @torch.no_grad()
+    def _settle(self, rows: torch.Tensor, next_state: Optional[torch.Tensor]) -> None:
+        c = self.config
+        rows = rows.clone()                      # may be has_pending itself, cleared below
+        b = torch.arange(rows.shape[0], device=rows.device)
+        v = self.baseline[b, self.last_state]
+        v_next = (torch.zeros_like(v) if next_state is None
+                  else self.baseline[b, next_state.clamp(0, self.baseline.shape[1] - 1)])
+        g = c.td_discount
+        td = (1.0 - g) * self.pending_reward + g * v_next - v
+        self.baseline[b, self.last_state] = v + c.baseline_rate * td * rows.to(td.dtype)
+        self.has_pending &= ~rows
+        self._release(td, rows)
+
+    @torch.no_grad()
+    def _release(self, release: torch.Tensor, active: torch.Tensor) -> None:
+        """Dopamine d <- d*exp(-1/tau_d) + release on ``active`` rows; dw = eta*sign*d*c."""
+        c = self.config
+        net = self.network
+        act = active.to(release.dtype)
         g_d = math.exp(-1.0 / c.tau_dopamine_decisions) if c.tau_dopamine_decisions > 0 else 0.0
         self.dopamine.copy_(torch.where(active, self.dopamine * g_d + release, self.dopamine))
         for n in self.names:
@@ -324,7 +433,6 @@ class SnnctlRSTDP(RSTDPRule):
             dw = (c.learning_rate * sign) * (self.dopamine * act)[:, None] * self.eligibility(n)
             proj.weight.add_(dw)
             proj.clamp_()
-
 
 class BraincogRSTDP(RSTDPRule):
     """The reference (BrainCog) rule with its NaN faults fixed; traces reset every decision."""
@@ -341,16 +449,25 @@ class BraincogRSTDP(RSTDPRule):
         else:
             self.elig.zero_().scatter_(1, syn, delta)
 
-    @torch.no_grad()
-    def _accumulate_shared(self, pre, post, steps, syn) -> None:
+    def _shared_G(self, pre, steps):
         c = self.config
         T = pre.shape[0]
         x = self._kernel(T, c.braincog_trace_decay, True) @ pre                   # (T,)
-        G = self._decision_weights(c.braincog_elig_decay, steps, T) * x[:, None]
-        self.elig.zero_().scatter_(1, syn, torch.einsum("tb,tbj->bj", G, post))
+        return self._decision_weights(c.braincog_elig_decay, steps, T) * x[:, None]
 
     @torch.no_grad()
-    def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None) -> None:
+    def _accumulate_shared(self, pre, post, steps, syn) -> None:
+        delta = self._shared_delta(pre, post, steps)
+        if self.elig.device.type == "cpu":
+            e = self.elig.numpy()
+            e[...] = 0
+            e[np.arange(e.shape[0])[:, None], syn.numpy()] = delta.numpy()
+        else:
+            self.elig.zero_().scatter_(1, syn, delta)
+
+    @torch.no_grad()
+    def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None,
+               terminal: Optional[torch.Tensor] = None) -> None:
         c = self.config
         net = self.network
         r, active = self._reward_rows(r, mask)
