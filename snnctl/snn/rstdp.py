@@ -408,31 +408,35 @@ class SnnctlRSTDP(RSTDPRule):
     @torch.no_grad()
     def _settle(self, rows: torch.Tensor, next_state: Optional[torch.Tensor]) -> None:
         c = self.config
-        rows = rows.clone()                      # may be has_pending itself, cleared below
-        b = torch.arange(rows.shape[0], device=rows.device)
-        v = self.baseline[b, self.last_state]
-        v_next = (torch.zeros_like(v) if next_state is None
-                  else self.baseline[b, next_state.clamp(0, self.baseline.shape[1] - 1)])
         g = c.td_discount
-        td = (1.0 - g) * self.pending_reward + g * v_next - v
-        self.baseline[b, self.last_state] = v + c.baseline_rate * td * rows.to(td.dtype)
-        self.has_pending &= ~rows
-        self._release(td, rows)
+        rows = rows.clone()                      # may be has_pending itself, cleared below
+        ls = self.last_state[:, None]
+        v = self.baseline.gather(1, ls)                                           # (B, 1)
+        # td = (1 - g) * r + g * V(s') - V(s)   (V(s') = 0 at a terminal)
+        td = self.pending_reward[:, None] * (1.0 - g)
+        if next_state is not None:
+            nxt = next_state.clamp(0, self.baseline.shape[1] - 1)[:, None]
+            td.add_(self.baseline.gather(1, nxt), alpha=g)
+        td.sub_(v)
+        act = rows.to(td.dtype)[:, None]
+        self.baseline.scatter_add_(1, ls, td * act * c.baseline_rate)
+        self.has_pending.logical_and_(rows.logical_not())
+        self._release(td[:, 0], rows)
 
     @torch.no_grad()
     def _release(self, release: torch.Tensor, active: torch.Tensor) -> None:
         """Dopamine d <- d*exp(-1/tau_d) + release on ``active`` rows; dw = eta*sign*d*c."""
         c = self.config
         net = self.network
-        act = active.to(release.dtype)
         g_d = math.exp(-1.0 / c.tau_dopamine_decisions) if c.tau_dopamine_decisions > 0 else 0.0
-        self.dopamine.copy_(torch.where(active, self.dopamine * g_d + release, self.dopamine))
+        d = self.dopamine
+        d.copy_(torch.where(active, d * g_d + release, d))
+        scale = (d * active.to(d.dtype)).mul_(c.learning_rate)[:, None]
         for n in self.names:
             proj = net.plastic[n]
-            sign = net.dopamine_sign[n]
-            dw = (c.learning_rate * sign) * (self.dopamine * act)[:, None] * self.eligibility(n)
-            proj.weight.add_(dw)
+            proj.weight.addcmul_(scale, self.eligibility(n), value=float(net.dopamine_sign[n]))
             proj.clamp_()
+
 
 class BraincogRSTDP(RSTDPRule):
     """The reference (BrainCog) rule with its NaN faults fixed; traces reset every decision."""
