@@ -156,9 +156,11 @@ class BDMSNNConfig:
     dtype: str = "float32"
     """Tensor dtype of the network: "float32" or "float64"."""
     fast_path: bool = True
-    """Simulate a decision with the fast path of :class:`~snnctl.snn.bdm.BDMSNN` (fewer tensor
-    operations; the same spikes and decisions as the plain step-by-step reference, weights equal
-    up to floating-point summation order); False runs the reference (tests, benchmarks)."""
+    """Simulate a decision with the fast paths of :class:`~snnctl.snn.bdm.BDMSNN` (the
+    reduced-network kernel — only the sub-network that can matter for the input state, in
+    NumPy for small batches — or the torch fast path; see the module docstring): the same
+    spikes and decisions as the plain step-by-step reference, weights equal up to
+    floating-point summation order. False runs the reference (tests, benchmarks)."""
 
     def __post_init__(self) -> None:
         choices = {"rule": RULES, "readout": READOUTS, "baseline": BASELINES,

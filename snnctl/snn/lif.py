@@ -116,6 +116,17 @@ def lif_step(state: LIFState, current: torch.Tensor, params: LIFParams
     return LIFState(v=v), spikes
 
 
+def _integrate_(v: torch.Tensor, current: torch.Tensor, params: LIFParams) -> None:
+    """The membrane's leak and input in place, in :func:`lif_step`'s operation order:
+    v <- (v - v_rest) * decay + v_rest + gain * current."""
+    a = params.decay
+    if params.v_rest == 0.0:
+        v.mul_(a)
+    else:
+        v.sub_(params.v_rest).mul_(a).add_(params.v_rest)
+    v.add_(current, alpha=params.gain)
+
+
 def lif_step_(v: torch.Tensor, current: torch.Tensor, params: LIFParams,
               spikes_out: torch.Tensor) -> torch.Tensor:
     """:func:`lif_step` in place: the same operations in the same order (so bit-identical
@@ -129,12 +140,7 @@ def lif_step_(v: torch.Tensor, current: torch.Tensor, params: LIFParams,
     Returns:
         ``spikes_out``.
     """
-    a = params.decay
-    if params.v_rest == 0.0:
-        v.mul_(a)
-    else:
-        v.sub_(params.v_rest).mul_(a).add_(params.v_rest)
-    v.add_(current, alpha=params.gain)
+    _integrate_(v, current, params)
     torch.gt(v, params.threshold, out=spikes_out)
     v.masked_fill_(spikes_out, params.v_reset)
     if params.v_floor != -math.inf:
@@ -254,12 +260,7 @@ def lif_step_split_(v: torch.Tensor, current: torch.Tensor, params: LIFParams,
     Returns:
         ``spikes_out``.
     """
-    a = params.decay
-    if params.v_rest == 0.0:
-        v.mul_(a)
-    else:
-        v.sub_(params.v_rest).mul_(a).add_(params.v_rest)
-    v.add_(current, alpha=params.gain)
+    _integrate_(v, current, params)
     np.greater(v.numpy(), np.float32(params.threshold), out=spikes_out)
     np.copyto(spikes_float.numpy(), spikes_out)
     torch.sub(1.0, spikes_float, out=scratch)
