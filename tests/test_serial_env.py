@@ -305,13 +305,14 @@ HOST_SCRIPT = textwrap.dedent("""
     from snnctl.hardware import SerialConfig, SerialPlateEnv
     plant, dec = PlantParams(), DecisionParams()
     ctl = RegionPolicyController(plant, dec)
-    with SerialPlateEnv(SerialConfig(url=sys.argv[1]), params=plant, decision=dec) as env:
+    # The emulator has walls and the episode no time limit: the loop runs until the signal,
+    # however late it comes on a loaded machine.
+    config = SerialConfig(url=sys.argv[1], max_episode_steps=10**9)
+    with SerialPlateEnv(config, params=plant, decision=dec) as env:
         obs, _ = env.reset(seed=0)
         k = 0
         while True:
-            obs, _, term, trunc, _ = env.step(ctl.predict(obs)[0])
-            if term or trunc:          # keep running until the signal, however long it takes
-                obs, _ = env.reset()
+            obs, *_ = env.step(ctl.predict(obs)[0])
             k += 1
             if k == 100:
                 print("running", flush=True)
@@ -319,7 +320,7 @@ HOST_SCRIPT = textwrap.dedent("""
 
 
 def test_pty_ctrl_c_on_the_host_sends_level(tmp_path):
-    with Emulator(tmp_path) as emu:
+    with Emulator(tmp_path, "--walls") as emu:
         host = subprocess.Popen([sys.executable, "-c", HOST_SCRIPT, emu.path],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
