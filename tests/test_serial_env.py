@@ -298,6 +298,7 @@ def test_pty_stalled_link_levels_and_reports_what_was_missing(tmp_path):
 
 
 HOST_SCRIPT = textwrap.dedent("""
+    import faulthandler
     import sys
     import numpy as np
     from snnctl.envs import PlantParams, DecisionParams
@@ -316,6 +317,8 @@ HOST_SCRIPT = textwrap.dedent("""
             k += 1
             if k == 100:
                 print("running", flush=True)
+                # Should the host hang after the signal, its stacks go to stderr.
+                faulthandler.dump_traceback_later(15, exit=True)
 """)
 
 
@@ -327,8 +330,13 @@ def test_pty_ctrl_c_on_the_host_sends_level(tmp_path):
             assert host.stdout.readline().strip() == "running"
             n_before = len(emu.events())
             host.send_signal(signal.SIGINT)
-            _, err = host.communicate(timeout=20)
-            assert "KeyboardInterrupt" in err and host.returncode != 0
+            try:
+                _, err = host.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                host.kill()
+                _, err = host.communicate()
+                pytest.fail(f"the host did not exit within 20 s of SIGINT; its stacks:\n{err}")
+            assert "KeyboardInterrupt" in err and host.returncode != 0, err
             assert emu.wait_for("level", after=n_before)
             events = emu.events()
             last_cmd = max(i for i, e in enumerate(events) if e["ev"] == "cmd")

@@ -53,6 +53,12 @@ WRITE_TIMEOUT_S = 1.0
 TIMEOUT_RESOLUTION_S = 1e-3
 """The port's read timeout is reprogrammed only when it changes by more than this."""
 DRAIN_WAIT_S = 1e-3
+LEVEL_DRAIN_S = 0.5
+"""LEVEL waits at most this long for the port's output buffer to empty (a bounded flush:
+pyserial's ``flush()`` is ``tcdrain``, which on a pseudo-terminal whose reader stalls never
+returns, and would keep a Ctrl-C'd host from exiting)."""
+LEVEL_DRAIN_POLL_S = 1e-3
+"""Poll interval of that wait."""
 """Streaming: how long to collect already-buffered lines after the awaited POS."""
 RECORD_FIELDS = ("episode", "step", "seq", "ack", "t_us", "touch", "x_m", "y_m", "vx_m_s", "vy_m_s",
                  "cmd_x_rad", "cmd_y_rad", "wire_x_urad", "wire_y_urad", "rtt_s",
@@ -120,15 +126,20 @@ class PlateLink:
             return True
         try:
             self.port.write(pr.LEVEL_LINE)
-            flush = getattr(self.port, "flush", None)
-            if flush is not None:
-                flush()
+            self._wait_output_sent(LEVEL_DRAIN_S)
         except Exception as err:  # the port may be gone; nothing else to do
             log.warning("serial port %s: LEVEL could not be sent: %s", self.url, err)
             return False
         self.stats.levels_sent += 1
         self.is_level = True
         return True
+
+    def _wait_output_sent(self, timeout_s: float) -> None:
+        """Wait until the port's output buffer is empty, at most ``timeout_s`` (a port without
+        ``out_waiting``, e.g. ``loop://``, returns at once)."""
+        deadline = time.monotonic() + timeout_s
+        while getattr(self.port, "out_waiting", 0) and time.monotonic() < deadline:
+            time.sleep(LEVEL_DRAIN_POLL_S)
 
     def _read_until(self, deadline: float):
         """Yield valid messages (plate -> host) until ``deadline`` (monotonic s)."""
