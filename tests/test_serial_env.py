@@ -299,7 +299,11 @@ def test_pty_stalled_link_levels_and_reports_what_was_missing(tmp_path):
 
 HOST_SCRIPT = textwrap.dedent("""
     import faulthandler
+    import signal
     import sys
+    # Ctrl-C raises KeyboardInterrupt even when this process was started with SIGINT
+    # ignored (a background job of a non-interactive shell inherits that).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     import numpy as np
     from snnctl.envs import PlantParams, DecisionParams
     from snnctl.controllers import RegionPolicyController
@@ -484,3 +488,33 @@ def test_pty_sim_trained_snn_brings_the_emulated_ball_into_the_target(tmp_path):
     assert stats["discards_total"] == 0 and stats["resends"] == 0
     after = ctl.weights()
     assert not np.array_equal(after["StrD1"], before["StrD1"]), "R-STDP went on over the wire"
+
+
+def test_level_does_not_wait_for_ever_on_a_stalled_port():
+    """LEVEL is written and its drain bounded: a port whose output never empties (a pty
+    whose reader stalled) does not hold the host — e.g. a Ctrl-C'd one — for ever."""
+    from snnctl.hardware.serial_env import LEVEL_DRAIN_S, PlateLink
+
+    class Stalled:
+        timeout = 0.1
+        in_waiting = 0
+        out_waiting = 12                      # never drains
+
+        def __init__(self):
+            self.written = []
+
+        def write(self, data):
+            self.written.append(bytes(data))
+            return len(data)
+
+        def close(self):
+            pass
+
+    port = Stalled()
+    link = PlateLink(port, "stalled://", SerialConfig(url="loop://"))
+    t0 = time.monotonic()
+    assert link.level() is True
+    waited = time.monotonic() - t0
+    from snnctl.hardware import protocol as pr
+    assert port.written[-1] == pr.LEVEL_LINE
+    assert LEVEL_DRAIN_S <= waited < LEVEL_DRAIN_S + 5.0     # bounded, not a speed figure
