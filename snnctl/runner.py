@@ -124,14 +124,14 @@ class RunSpec:
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
                 raise ValueError(f"{name}={v!r} must be an integer >= 1")
-        if self.episode_steps > 0 and self.mode == "serial":
-            raise ValueError(f"episode_steps={self.episode_steps!r} applies to simulation only; "
-                             f"a real plate's episodes end by serial.max_episode_steps")
         for name in ("episode_steps", "checkpoint_every", "tb_every", "tb_scalar_every",
                      "log_every"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}={v!r} must be an integer >= 0")
+        if self.episode_steps > 0 and self.mode == "serial":
+            raise ValueError(f"episode_steps={self.episode_steps!r} applies to simulation only; "
+                             f"a real plate's episodes end by serial.max_episode_steps")
         eval_steps = int(math.ceil(self.steps * self.metrics.eval_window_frac))
         if eval_steps < self.metrics.nperseg:
             raise ValueError(

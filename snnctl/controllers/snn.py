@@ -108,13 +108,13 @@ class BDMSNNController:
         if t_s is not None:
             learn_rows = np.asarray(t_s, dtype=np.float64).reshape(-1) > 0
         term = np.asarray(terminated, dtype=bool).reshape(-1)
+        term_rows = torch.from_numpy(np.repeat(term, AXES))
         if self.config.learn:
             mask = torch.from_numpy(np.repeat(learn_rows, AXES))
             self.rule.reward(torch.from_numpy(r.reshape(-1)).to(self.network.dtype), mask,
-                             terminal=torch.from_numpy(np.repeat(term, AXES)))
+                             terminal=term_rows)
         if term.any():
-            rows = torch.from_numpy(np.repeat(term, AXES))
-            self.rule.reset_state(rows)
+            self.rule.reset_state(term_rows)
 
     # --- state --------------------------------------------------------------------------------
     def state_dict(self) -> Dict[str, Any]:

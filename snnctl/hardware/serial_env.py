@@ -53,13 +53,13 @@ WRITE_TIMEOUT_S = 1.0
 TIMEOUT_RESOLUTION_S = 1e-3
 """The port's read timeout is reprogrammed only when it changes by more than this."""
 DRAIN_WAIT_S = 1e-3
+"""Streaming: how long to collect already-buffered lines after the awaited POS."""
 LEVEL_DRAIN_S = 0.5
 """LEVEL waits at most this long for the port's output buffer to empty (a bounded flush:
 pyserial's ``flush()`` is ``tcdrain``, which on a pseudo-terminal whose reader stalls never
 returns, and would keep a Ctrl-C'd host from exiting)."""
 LEVEL_DRAIN_POLL_S = 1e-3
 """Poll interval of that wait."""
-"""Streaming: how long to collect already-buffered lines after the awaited POS."""
 RECORD_FIELDS = ("episode", "step", "seq", "ack", "t_us", "touch", "x_m", "y_m", "vx_m_s", "vy_m_s",
                  "cmd_x_rad", "cmd_y_rad", "wire_x_urad", "wire_y_urad", "rtt_s",
                  "reward_x", "reward_y")
