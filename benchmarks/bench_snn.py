@@ -1,23 +1,23 @@
 """Speed of the BDM-SNN controller: prints latency and throughput (never asserts on time).
 
 * latency: one decision for one plate (both axes, R-STDP update included: ``predict`` +
-  ``observe``), p50 / p99 / max in microseconds;
-* throughput: axis-decisions per second (learning included) at 1, 64, 1024, 4096 plates;
-* peak memory: the process's peak resident set size after each batch size;
-* every figure for the fast path (the default, ``BDMSNNConfig.fast_path=True``) and for the
-  plain step-by-step reference (``fast_path=False``) in the same process, and their ratio, so
-  that the speed-up does not depend on how loaded the machine is;
-* a check that both paths made the same decisions on the timed sequence.
+  ``observe``), p50 / p99 / max in microseconds, on ``--threads`` torch threads (default 1:
+  one core);
+* throughput: axis-decisions per second (learning included) at 1, 64, 1024, 4096 plates, on
+  each of ``--tp-threads`` (default 1 and 2: this machine's cores);
+* peak memory: the process's peak resident set size after each point;
+* every figure for three implementations in the same process: the fast path with the
+  compiled kernel (the default: ``snnctl/snn/_kernel.c``), the same fast path in NumPy
+  (``BDMSNNConfig.compiled=False``) and the plain step-by-step reference
+  (``fast_path=False``), with the speed-up over the reference, so that the ratios do not
+  depend on how loaded the machine is;
+* a check that each fast path made the reference's decisions on the timed sequence.
 
 Observations and rewards come from a pre-recorded run of the simulated plate, so only the
 controller is timed.
 
-The fast path is the network's kernel (``snnctl.snn.bdm._Kernel``: NumPy for small batches,
-torch arithmetic with NumPy bookkeeping for large ones); latency is timed on ``--threads``
-torch threads (default 1: one core), throughput on ``--tp-threads`` (default 1).
-
     python benchmarks/bench_snn.py
-    python benchmarks/bench_snn.py --batches 1,64 --latency-n 500 --threads 2
+    python benchmarks/bench_snn.py --batches 1,64 --latency-n 500 --tp-threads 1
 """
 
 from __future__ import annotations
@@ -34,14 +34,17 @@ import torch
 
 from snnctl.controllers.snn import BDMSNNController
 from snnctl.envs import BallOnPlateVectorEnv
-from snnctl.snn import BDMSNNConfig
+from snnctl.snn import BDMSNNConfig, ckernel
 
 RECORD_STEPS = 200
 """Steps of the recorded run the timed loops cycle through."""
 WARMUP_CALLS = 3
 """Untimed predict+observe calls before each throughput point."""
-PATHS = (("fast", True), ("reference", False))
-"""(label, BDMSNNConfig.fast_path) of the two implementations timed."""
+PATHS = (("compiled", dict(fast_path=True, compiled=True)),
+         ("numpy", dict(fast_path=True, compiled=False)),
+         ("reference", dict(fast_path=False)))
+"""(label, BDMSNNConfig fields) of the three implementations timed: the fast path with the
+compiled kernel (the default), the same fast path in NumPy, the step-by-step reference."""
 
 
 def record(batch: int, steps: int, seed: int = 0):
@@ -78,16 +81,16 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def controller(env, batch: int, fast: bool) -> BDMSNNController:
-    ctl = BDMSNNController(env.params, env.decision, BDMSNNConfig(fast_path=fast), seed=1)
+def controller(env, batch: int, fields: dict) -> BDMSNNController:
+    ctl = BDMSNNController(env.params, env.decision, BDMSNNConfig(**fields), seed=1)
     ctl.reset(batch)
     return ctl
 
 
-def throughput(env, data, batch: int, fast: bool, seconds: float
+def throughput(env, data, batch: int, fields: dict, seconds: float
                ) -> Tuple[float, float, float, List[np.ndarray]]:
     """(axis-decisions/s, us per call, mean network steps, actions) over ~``seconds``."""
-    ctl = controller(env, batch, fast)
+    ctl = controller(env, batch, fields)
     acts: List[np.ndarray] = []
     timed_loop(ctl, data, WARMUP_CALLS, acts)
     n, total, steps = 0, 0.0, 0.0
@@ -105,41 +108,45 @@ def main(argv: List[str] = None) -> int:
     ap.add_argument("--latency-n", type=int, default=2000)
     ap.add_argument("--seconds", type=float, default=3.0, help="time per throughput point")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (latency)")
-    ap.add_argument("--tp-threads", type=int, default=1,
-                    help=f"torch threads (throughput; this machine has {os.cpu_count()} cores, "
-                         "but a second thread does not pay at these array sizes)")
+    ap.add_argument("--tp-threads", default="1,2",
+                    help=f"comma-separated torch thread counts for throughput (this machine "
+                         f"has {os.cpu_count()} cores; the compiled kernel splits batches of "
+                         f"{ckernel.THREAD_MIN_BATCH}+ networks over them)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()} (latency), "
-          f"{args.tp_threads} (throughput)")
+          f"{args.tp_threads} (throughput); compiled kernel: "
+          f"{'loaded' if ckernel.library() is not None else ckernel.load_error()}")
     env, data = record(1, RECORD_STEPS)
     p50 = {}
-    for label, fast in PATHS:
-        ctl = controller(env, 1, fast)
+    for label, fields in PATHS:
+        ctl = controller(env, 1, fields)
         timed_loop(ctl, data, 200)
         lat = timed_loop(ctl, data, args.latency_n) * 1e6
         p50[label] = float(np.median(lat))
         print(f"latency {label:>9}, 1 plate (2 axis-decisions, learning included): "
               f"p50 {np.median(lat):.0f} us, p99 {np.percentile(lat, 99):.0f} us, "
               f"max {lat.max():.0f} us (n={args.latency_n})", flush=True)
-    print(f"latency p50 ratio reference/fast: {p50['reference'] / p50['fast']:.1f}x")
-    torch.set_num_threads(args.tp_threads)
-    print(f"{'plates':>7} {'path':>9} {'axis-dec/s':>12} {'us/call':>10} {'net steps':>9} "
-          f"{'peak RSS MB':>11} {'speed-up':>8} {'same actions':>12}")
+    for label in ("compiled", "numpy"):
+        print(f"latency p50 ratio reference/{label}: {p50['reference'] / p50[label]:.1f}x")
+    print(f"{'plates':>7} {'threads':>7} {'path':>9} {'axis-dec/s':>12} {'us/call':>10} "
+          f"{'net steps':>9} {'peak RSS MB':>11} {'speed-up':>8} {'same actions':>12}")
     for b in (int(x) for x in args.batches.split(",")):
         env, data = record(b, 20)
-        res = {}
-        for label, fast in PATHS:
-            res[label] = throughput(env, data, b, fast, args.seconds)
-        n = min(len(res["fast"][3]), len(res["reference"][3]))
-        same = all(np.array_equal(x, y) for x, y in zip(res["fast"][3][:n],
-                                                         res["reference"][3][:n]))
-        for label, _ in PATHS:
-            rate, us, steps, _ = res[label]
-            extra = (f"{rate / res['reference'][0]:>7.1f}x {str(same) + f' ({n})':>12}"
-                     if label == "fast" else "")
-            print(f"{b:>7} {label:>9} {rate:>12.0f} {us:>10.0f} {steps:>9.2f} "
-                  f"{peak_rss_mb():>11.0f} {extra}", flush=True)
+        for nt in (int(x) for x in args.tp_threads.split(",")):
+            torch.set_num_threads(nt)
+            res = {label: throughput(env, data, b, fields, args.seconds)
+                   for label, fields in PATHS}
+            ref = res["reference"]
+            for label, _ in PATHS:
+                rate, us, steps, acts = res[label]
+                extra = ""
+                if label != "reference":
+                    n = min(len(acts), len(ref[3]))
+                    same = all(np.array_equal(x, y) for x, y in zip(acts[:n], ref[3][:n]))
+                    extra = f"{rate / ref[0]:>7.1f}x {str(same) + f' ({n})':>12}"
+                print(f"{b:>7} {nt:>7} {label:>9} {rate:>12.0f} {us:>10.0f} {steps:>9.2f} "
+                      f"{peak_rss_mb():>11.0f} {extra}", flush=True)
     return 0
 
 

@@ -183,21 +183,28 @@ def test_fast_path_equals_reference_path(cfg_kw, B, n):
     assert torch.equal(fnet.visits, rnet.visits) and torch.equal(fnet.noise_pos, rnet.noise_pos)
 
 
-def test_fast_path_is_used_by_default_and_raster_is_exact_at_small_batch():
-    net = BDMSNN(BDMSNNConfig(), 9, 2, batch=2)
+@pytest.mark.parametrize("compiled", [False, True])
+def test_fast_path_is_used_by_default_and_raster_is_exact_at_small_batch(compiled):
+    net = BDMSNN(BDMSNNConfig(compiled=compiled), 9, 2, batch=2)
     rule = make_rule(net)
     assert net._dlpfc_trains() is not None and rule._active_synapses() is not None
     assert rule._active_synapses().shape == (9, 4)     # D1 and D2 synapses of each state
-    assert net._kernel() is not None                   # the NumPy kernel (batch >= 2)
+    assert net._kernel() is not None                   # the kernel (batch >= 2)
+    assert (net._kernel().cspec is not None) == compiled
     ref = BDMSNN(BDMSNNConfig(fast_path=False), 9, 2, batch=2)
-    one = BDMSNN(BDMSNNConfig(), 9, 2, batch=1)        # a single network: torch fast path
-    one_ref = BDMSNN(BDMSNNConfig(fast_path=False), 9, 2, batch=1)
+    one = BDMSNN(BDMSNNConfig(compiled=compiled), 9, 2, batch=1)   # a single network:
+    one_ref = BDMSNN(BDMSNNConfig(fast_path=False), 9, 2, batch=1)  # torch fast path
     assert one._kernel() is None
     for s in range(9):
         st = torch.tensor([s, 8 - s])
         a, b = net(st), ref(st)
         assert a.columns is not None and b.columns is None
-        assert torch.equal(a.raster, b.raster)                      # every step, every neuron
-        assert torch.equal(a.raster_of([1]), b.raster[:, 1:])
+        assert torch.equal(a.steps, b.steps)
+        if compiled:        # each network runs until its own decision is over, then zeros
+            ran = (torch.arange(a.raster.shape[0])[:, None] < a.steps[None, :])[..., None]
+            assert torch.equal(a.raster, b.raster[:a.raster.shape[0]] * ran)
+        else:               # the NumPy kernel runs the batch's steps: every step, every neuron
+            assert torch.equal(a.raster, b.raster)
+        assert torch.equal(a.raster_of([1]), a.raster[:, 1:])
         a, b = one(st[:1]), one_ref(st[:1])
         assert torch.equal(a.raster, b.raster) and torch.equal(one.neurons.v, one_ref.neurons.v)

@@ -29,11 +29,12 @@ def _randomise(net, rule, g, integral_visits=True):
     rule.elig.copy_(0.1 * torch.randn(rule.elig.shape, generator=g))
 
 
-def _pair(cfg_kw, B, n, seed, integral_visits=True):
-    """The same random decisions and rewards through the kernel and the reference path."""
+def _pair(cfg_kw, B, n, seed, integral_visits=True, compiled=False):
+    """The same random decisions and rewards through the kernel (NumPy, or ``compiled``) and
+    the reference path."""
     runs = []
     for fast in (True, False):
-        cfg = BDMSNNConfig(fast_path=fast, **cfg_kw)
+        cfg = BDMSNNConfig(fast_path=fast, compiled=compiled, **cfg_kw)
         net = BDMSNN(cfg, cfg.state_space, 2, batch=B, seeds=range(seed, seed + B))
         rule = make_rule(net)
         g = torch.Generator().manual_seed(seed)
@@ -69,7 +70,9 @@ def _check(runs, expect_kernel=True):
                                 for s in f.state.tolist()])            # (B, 2 na)
             want = torch.gather(rr, 2, cols[None].expand(rr.shape[0], -1, -1)) > 0
             got = fpost.to_dense() if fpost.is_sparse else fpost
-            assert fpost.is_sparse == (f.steps.shape[0] >= FAST_COMPACT_MIN_BATCH)
+            compiled = fnet._kernel().cspec is not None
+            assert fpost.is_sparse == (not compiled
+                                       and f.steps.shape[0] >= FAST_COMPACT_MIN_BATCH)
             assert torch.equal(got & valid, want & valid)
     tol = 1e-5
     for name in fnet.plastic:
@@ -79,17 +82,19 @@ def _check(runs, expect_kernel=True):
     assert torch.equal(fnet.visits, rnet.visits) and torch.equal(fnet.noise_pos, rnet.noise_pos)
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("B, n, seed", [(1, 60, 1), (2, 150, 2), (3, 100, 3), (7, 60, 4)])
-def test_kernel_equals_reference_small_batches(B, n, seed):
-    _check(_pair({}, B, n, seed), expect_kernel=B >= 2)
+def test_kernel_equals_reference_small_batches(B, n, seed, compiled):
+    _check(_pair({}, B, n, seed, compiled=compiled), expect_kernel=B >= 2)
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("B, n, seed", [
     (FAST_COMPACT_MIN_BATCH, 12, 5),               # torch steps, NumPy tail at once
     (3 * FAST_TAIL_BATCH, 8, 6),                    # torch steps with compaction, then NumPy
 ])
-def test_kernel_equals_reference_large_batches(B, n, seed):
-    _check(_pair({}, B, n, seed))
+def test_kernel_equals_reference_large_batches(B, n, seed, compiled):
+    _check(_pair({}, B, n, seed, compiled=compiled))
 
 
 @pytest.mark.parametrize("cfg_kw", [
@@ -104,13 +109,16 @@ def test_kernel_equals_reference_large_batches(B, n, seed):
     {"state_space": 10},
     {"w_gpe_stn": 0.3, "w_stn_gpi": 0.35, "w_d1_gpi": 1.7},   # other inexact sums
 ])
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("B", [2, FAST_COMPACT_MIN_BATCH + 3])
-def test_kernel_equals_reference_configs(cfg_kw, B):
-    _check(_pair(cfg_kw, B, 25 if B < 10 else 6, 7))
+def test_kernel_equals_reference_configs(cfg_kw, B, compiled):
+    _check(_pair(cfg_kw, B, 25 if B < 10 else 6, 7, compiled=compiled))
 
 
-def test_non_integral_visits_take_the_direct_std():
-    _check(_pair({}, 3, 40, 8, integral_visits=False))
+@pytest.mark.parametrize("compiled", [False, True])
+def test_non_integral_visits_take_the_direct_std(compiled):
+    # (the compiled kernel hands such counts to the NumPy kernel)
+    _check(_pair({}, 3, 40, 8, integral_visits=False, compiled=compiled))
 
 
 def test_paths_without_the_kernel_still_equal_the_reference():
@@ -168,7 +176,7 @@ def test_numpy_and_split_lif_equal_torch(params):
 
 
 def test_decision_raster_is_built_on_demand():
-    net = BDMSNN(BDMSNNConfig(), 9, 2, batch=3)
+    net = BDMSNN(BDMSNNConfig(compiled=False), 9, 2, batch=3)   # (runs the batch's steps)
     ref = BDMSNN(BDMSNNConfig(fast_path=False), 9, 2, batch=3)
     st = torch.tensor([0, 4, 8])
     a, b = net(st), ref(st)
@@ -178,12 +186,14 @@ def test_decision_raster_is_built_on_demand():
     assert torch.equal(b.raster_of([1]), b.raster[:, [1]])
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize("B", [3, FAST_COMPACT_MIN_BATCH])
-def test_noise_window_wrapping_around_the_table(B):
+def test_noise_window_wrapping_around_the_table(B, compiled):
     """Networks whose noise window wraps past the end of the shared table."""
     runs = []
     for fast in (True, False):
-        net = BDMSNN(BDMSNNConfig(fast_path=fast), 9, 2, batch=B, seeds=range(B))
+        net = BDMSNN(BDMSNNConfig(fast_path=fast, compiled=compiled), 9, 2, batch=B,
+                     seeds=range(B))
         rule = make_rule(net)
         net.noise_pos.copy_(NOISE_TABLE_SIZE - 1 - torch.arange(B) * 7)
         g = torch.Generator().manual_seed(11)

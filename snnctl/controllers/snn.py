@@ -28,6 +28,7 @@ from ..envs.params import PlantParams
 from ..io import atomic_torch_save
 from ..snn.bdm import BDMSNN, Decision
 from ..snn.config import BDMSNNConfig
+from ..snn.nograd import no_grad
 from ..snn.rstdp import make_rule
 from .base import as_batch
 
@@ -80,41 +81,39 @@ class BDMSNNController:
         o = as_batch(obs)
         return dp.discretise(o[:, :2] - self.target, o[:, 2:], self.decision)
 
-    @torch.no_grad()
+    @no_grad
     def predict(self, obs: np.ndarray) -> np.ndarray:
         """Actions (B, 2) in [-1, 1] for observations (B, 4)."""
         o = as_batch(obs)
         if o.shape[0] != self.n_plates:
             raise ValueError(f"got {o.shape[0]} observations for {self.n_plates} plates; "
                              f"call reset(batch={o.shape[0]}) first")
-        state = self.states(o)
+        state = dp.discretise(o[:, :2] - self.target, o[:, 2:], self.decision)
         out = self.network(torch.from_numpy(state.reshape(-1)))
         self._last = out
         action = out.action.numpy().reshape(-1, AXES)
         tilt = dp.decode_action(action, state, self.decision)
-        return np.clip(tilt / self.plant.max_tilt_rad, -1.0, 1.0)
+        # (np.clip's dispatch costs more than the two ufuncs at this size)
+        return np.minimum(np.maximum(tilt / self.plant.max_tilt_rad, -1.0), 1.0)
 
-    @torch.no_grad()
+    @no_grad
     def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
                 terminated: np.ndarray) -> None:
         """Learn from the per-axis rewards (B, 2) of the step after the last :meth:`predict`."""
         r = np.asarray(axis_reward, dtype=np.float64).reshape(-1, AXES)
         if r.shape[0] != self.n_plates:
             raise ValueError(f"axis_reward has {r.shape[0]} plates; expected {self.n_plates}")
-        if not np.all(np.isfinite(r)):
+        if not np.isfinite(r).all():
             raise ValueError("axis_reward must be finite")
         t_s = None if info is None else info.get("t_s")
-        learn_rows = np.ones(self.n_plates, dtype=bool)
-        if t_s is not None:
-            learn_rows = np.asarray(t_s, dtype=np.float64).reshape(-1) > 0
         term = np.asarray(terminated, dtype=bool).reshape(-1)
-        term_rows = torch.from_numpy(np.repeat(term, AXES))
+        term_rows = np.repeat(term, AXES)
         if self.config.learn:
-            mask = torch.from_numpy(np.repeat(learn_rows, AXES))
-            self.rule.reward(torch.from_numpy(r.reshape(-1)).to(self.network.dtype), mask,
-                             terminal=term_rows)
+            mask = (None if t_s is None
+                    else np.repeat(np.asarray(t_s, dtype=np.float64).reshape(-1) > 0, AXES))
+            self.rule.reward(r.reshape(-1), mask, terminal=term_rows)
         if term.any():
-            self.rule.reset_state(term_rows)
+            self.rule.reset_state(torch.from_numpy(term_rows))
 
     # --- state --------------------------------------------------------------------------------
     def state_dict(self) -> Dict[str, Any]:

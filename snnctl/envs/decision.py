@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -113,43 +114,88 @@ class DecisionParams:
         return dataclasses.replace(self, **changes)
 
 
+class _Tables(NamedTuple):
+    """Lookup tables of one DecisionParams (see :func:`_tables`)."""
+
+    e_thr: np.ndarray
+    """(4,) ``searchsorted(e_thr, e)`` (side "left": how many are < e) is the region: the
+    adjacent doubles below -d_near and -d_target (< e means >= -d), then d_target, d_near."""
+    v_thr: np.ndarray
+    """(3,) ``searchsorted(v_thr, v)`` is the velocity bin: 0 v < -deadband, 1 -deadband <=
+    v < 0, 2 0 <= v <= deadband, 3 v > deadband."""
+    state: np.ndarray
+    """(20,) state of (region, velocity bin) at index region * 4 + bin."""
+    region: np.ndarray
+    """(n_states,) region of each state."""
+    tilt: np.ndarray
+    """(n_states,) decoder tilt magnitude of each state (rad)."""
+
+
+V_BINS = 4
+"""Velocity bins of :class:`_Tables` (fast -, slow -, slow +, fast +)."""
+
+_TABLES: Tuple[Optional[DecisionParams], Optional[_Tables]] = (None, None)
+
+
+def _tables(params: DecisionParams) -> _Tables:
+    """The lookup tables of ``params`` (a one-entry cache by identity: a decision of a small
+    batch then costs a few NumPy operations, each about a microsecond)."""
+    global _TABLES
+    cached_params, tables = _TABLES
+    if cached_params is params:
+        return tables
+    ns = params.state_space
+    first = np.array([0, 2, 4, 5, 7]) if ns == 9 else np.array([0, 2, 4, 6, 8])
+    state = np.zeros(5 * V_BINS, dtype=np.int64)
+    for reg in range(5):
+        for vbin in range(V_BINS):
+            if reg == TARGET:         # 10 states: split by the sign of v (v >= 0: bins 2, 3)
+                off = 0 if ns == 9 else int(vbin >= 2)
+            elif reg < TARGET:        # e < 0: toward the target is v > deadband
+                off = int(vbin != 3)
+            else:                     # e > 0: toward is v < -deadband
+                off = int(vbin != 0)
+            state[reg * V_BINS + vbin] = first[reg] + off
+    region_of = np.zeros(ns, dtype=np.int64)
+    for reg in range(5):
+        region_of[first[reg]:first[reg] + (1 if reg == TARGET and ns == 9 else 2)] = reg
+    mags = np.array([params.tilt_far_rad, params.tilt_near_rad, params.tilt_target_rad,
+                     params.tilt_near_rad, params.tilt_far_rad])
+    below = -np.inf
+    tables = _Tables(
+        e_thr=np.array([np.nextafter(-params.d_near_m, below),
+                        np.nextafter(-params.d_target_m, below),
+                        params.d_target_m, params.d_near_m]),
+        v_thr=np.array([np.nextafter(-params.vel_deadband_m_s, below), np.nextafter(0.0, below),
+                        params.vel_deadband_m_s]),
+        state=state, region=region_of, tilt=mags[region_of])
+    _TABLES = (params, tables)
+    return tables
+
+
 def region(error_m: np.ndarray, params: DecisionParams) -> np.ndarray:
-    """Region code (FAR_NEG .. FAR_POS) of each error, same shape as ``error_m``."""
-    e = np.asarray(error_m)
-    out = np.full(e.shape, TARGET, dtype=np.int64)
-    out = np.where(e > params.d_target_m, NEAR_POS, out)
-    out = np.where(e > params.d_near_m, FAR_POS, out)
-    out = np.where(e < -params.d_target_m, NEAR_NEG, out)
-    out = np.where(e < -params.d_near_m, FAR_NEG, out)
-    return out
+    """Region code (FAR_NEG .. FAR_POS) of each finite error, same shape as ``error_m``
+    (int64): far- below -d_near, near- below -d_target, the target up to +-d_target
+    inclusive, near+ up to d_near inclusive, far+ beyond."""
+    return _tables(params).e_thr.searchsorted(np.asarray(error_m, dtype=np.float64))
 
 
 def discretise(error_m: np.ndarray, vel_m_s: np.ndarray, params: DecisionParams) -> np.ndarray:
-    """Discrete state index of each (error, velocity) pair, any shape (int64)."""
-    e = np.asarray(error_m, dtype=np.float64)
-    v = np.asarray(vel_m_s, dtype=np.float64)
-    reg = region(e, params)
-    away = ((e * v) >= 0) | (np.abs(v) <= params.vel_deadband_m_s)
-    away = away.astype(np.int64)
-    # Index of the first state of each region: [far-, near-, target, near+, far+].
-    if params.state_space == 9:
-        base = np.array([0, 2, 4, 5, 7])
-        return base[reg] + np.where(reg != TARGET, away, 0)
-    base = np.array([0, 2, 4, 6, 8])
-    moving_pos = (v >= 0).astype(np.int64)
-    return base[reg] + np.where(reg != TARGET, away, moving_pos)
+    """Discrete state index of each (finite) (error, velocity) pair, any shape (int64).
+
+    Outside the target the state is *toward* when the ball moves to the target faster than
+    the dead band (e * v < 0 and |v| > ``vel_deadband_m_s``), else *away*; in the 10-state
+    target it is the sign of v (v >= 0: moving +). Computed as a table lookup by (region,
+    velocity bin), two ``searchsorted`` calls."""
+    t = _tables(params)
+    reg = t.e_thr.searchsorted(np.asarray(error_m, dtype=np.float64))
+    vbin = t.v_thr.searchsorted(np.asarray(vel_m_s, dtype=np.float64))
+    return t.state[reg * V_BINS + vbin]
 
 
 def state_region(state: np.ndarray, params: DecisionParams) -> np.ndarray:
     """Region code of each discrete state index."""
-    s = np.asarray(state)
-    if params.state_space == 9:
-        table = np.array([FAR_NEG, FAR_NEG, NEAR_NEG, NEAR_NEG, TARGET,
-                          NEAR_POS, NEAR_POS, FAR_POS, FAR_POS])
-    else:
-        table = np.array([FAR_NEG, FAR_NEG, NEAR_NEG, NEAR_NEG, TARGET, TARGET,
-                          NEAR_POS, NEAR_POS, FAR_POS, FAR_POS])
-    return table[s]
+    return _tables(params).region[np.asarray(state)]
 
 
 def axis_reward(prev_error_m: np.ndarray, error_m: np.ndarray, failed: np.ndarray,
@@ -183,11 +229,8 @@ def axis_reward(prev_error_m: np.ndarray, error_m: np.ndarray, failed: np.ndarra
 
 def decode_action(action: np.ndarray, state: np.ndarray, params: DecisionParams) -> np.ndarray:
     """Tilt command (rad) of each discrete action in its state: sign by action, size by region."""
-    reg = state_region(state, params)
-    mags = np.array([params.tilt_far_rad, params.tilt_near_rad, params.tilt_target_rad,
-                     params.tilt_near_rad, params.tilt_far_rad])
     sign = np.where(np.asarray(action) == 1, 1.0, -1.0)
-    return sign * mags[reg]
+    return np.multiply(sign, _tables(params).tilt[state])
 
 
 def correct_action(state: np.ndarray, params: DecisionParams) -> np.ndarray:

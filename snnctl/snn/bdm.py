@@ -51,6 +51,16 @@ summation order. On the large-batch paths a network is not simulated after its o
 (its raster entries there stay 0; nothing reads them), and the kernel keeps no final
 membranes (``neurons.v`` is left empty: every decision starts from rest).
 
+Compiled kernel (``config.compiled``, default on): the kernel's decision, and the rule's CPU
+bookkeeping (:mod:`snnctl.snn.rstdp`), run as C code built with the system C compiler on first
+use (:mod:`snnctl.snn.ckernel`, ``_kernel.c``). It performs the NumPy kernel's floating-point
+operations in the same order and precision, so its spikes, decisions, weights and every buffer
+are the NumPy kernel's bit for bit; it runs each network until its own decision is over (its
+raster entries after ``steps`` are 0) and splits large batches over ``torch.get_num_threads()``
+threads. :meth:`BDMSNN._forward_c` keeps the Python around the call short: at one plate
+(two networks) that Python is most of the time. Without a working compiler the NumPy kernel
+runs.
+
 Randomness is per network, so that B networks in one call equal B single calls: a fixed
 table of ``NOISE_TABLE_SIZE`` standard normals (seed ``NOISE_TABLE_SEED``) is read by each
 network from its own position (``noise_pos``, a buffer: start drawn from the network's seed,
@@ -60,6 +70,7 @@ advancing by a fixed window per decision). A network's stream repeats after
 
 from __future__ import annotations
 
+import ctypes
 import math
 from dataclasses import dataclass
 from typing import Dict, List, NamedTuple, Optional, Sequence, Tuple
@@ -68,7 +79,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from . import ckernel
 from .config import BDMSNNConfig
+from .nograd import no_grad
 from .lif import LIF, LIFState, NumpyLIF, lif_step, lif_step_, lif_step_split_
 from .projections import EXCITATORY, INHIBITORY, PlasticProjection, Projection, make_mask
 
@@ -201,8 +214,9 @@ class Decision(NamedTuple):
     (M = N neurons, network dtype) when ``columns`` is None; else (bool) the NumPy kernel's
     columns (:class:`_Kernel`), mapped to the neurons by ``columns``."""
     columns: Optional[torch.Tensor] = None
-    """(B, N) int64: the column of ``spikes`` that holds each neuron's spikes (M: a neuron that
-    never fires); None when ``spikes`` is the raster."""
+    """(ns, N) int64: for each input state, the column of ``spikes`` that holds each neuron's
+    spikes (M: a neuron that never fires; network b's row is ``columns[state[b]]``); None
+    when ``spikes`` is the raster."""
     post: Optional[torch.Tensor] = None
     """(T, B, k) bool spikes of the post-synaptic neurons of the plastic synapses from the
     input state's DLPFC neuron (projections in network order, then synapse order: what the
@@ -219,13 +233,13 @@ class Decision(NamedTuple):
 
     def raster_of(self, rows: Optional[Sequence[int]]) -> torch.Tensor:
         """:attr:`raster` of the networks ``rows`` only (None: all), (T, len(rows), N)."""
-        spikes, cols = self.spikes, self.columns
+        spikes, cols, state = self.spikes, self.columns, self.state
         if rows is not None:
             rows_t = torch.as_tensor(rows, dtype=torch.int64).reshape(-1)
-            spikes = spikes[:, rows_t]
-            cols = None if cols is None else cols[rows_t]
+            spikes, state = spikes[:, rows_t], state[rows_t]
         if cols is None:
             return spikes
+        cols = cols[state]
         T, B, _ = spikes.shape
         pad = torch.cat([spikes, torch.zeros(T, B, 1, dtype=spikes.dtype)], 2)
         return pad.gather(2, cols.unsqueeze(0).expand(T, -1, -1)).to(torch.float32)
@@ -321,9 +335,8 @@ class BDMSNN(nn.Module):
         self._kernel_obj: Optional[_Kernel] = None
         self._kernel_key: Tuple = ()
         self._sigma_table: Optional[np.ndarray] = None
-        self._visits_key: Tuple = ()
-        self._visits_integral = False
-        self._visit_bound = 0.0
+        self._sigma_ptr = 0
+        self._vis = _VisitBook()
         self._rows_cache = np.zeros(0, dtype=np.int64)
         self._stop_hint = 0     # fast path: step count of the last decision (no effect
         #                               on results, only on when the stop is first looked for)
@@ -395,7 +408,7 @@ class BDMSNN(nn.Module):
         (the cache key is each weight tensor's in-place version counter)."""
         if self._w_tensors is None:
             self._w_tensors = [p.weight for p in self.fixed.values()]
-        key = tuple(w._version for w in self._w_tensors)
+        key = tuple([w._version for w in self._w_tensors])
         if self._w_cache is None or key != self._w_key:
             W = torch.zeros(self.n_neurons, self.n_neurons, dtype=self.dtype,
                             device=self.bias.device)
@@ -456,11 +469,13 @@ class BDMSNN(nn.Module):
         path, count readout, float64, not on the CPU, a single network, or a structure the
         kernel cannot reproduce exactly: ``_Kernel.reason``)."""
         c = self.config
+        bias = self._buffers["bias"]         # (not self.bias: Module.__getattr__ is slow)
         if not (c.fast_path and c.readout == "first_spike" and self.dtype == torch.float32
-                and self.bias.device.type == "cpu" and self.batch >= FAST_KERNEL_MIN_BATCH):
+                and bias.device.type == "cpu"
+                and self._buffers["seeds"].shape[0] >= FAST_KERNEL_MIN_BATCH):
             return None
         W = self.fixed_weights()
-        key = (self._w_key, id(W), self.bias._version, self.bias.data_ptr())
+        key = (self._w_key, id(W), bias._version, bias.data_ptr())
         if self._kernel_key != key:
             trains = self._dlpfc_trains()
             k = _Kernel(self) if trains is not None else None
@@ -472,6 +487,10 @@ class BDMSNN(nn.Module):
                 k.C0_t = torch.from_numpy(k.C0)
                 k.tie_offsets = np.arange(self.horizon * self.na, self.noise_window)
                 k.groups_t = [(j0, j1, pc, torch.from_numpy(lut)) for j0, j1, pc, lut in k.groups]
+                k.cspec = (_CSpec(self, k, table) if c.compiled and ckernel.library() is not None
+                           else None)
+                k.expand_t = torch.from_numpy(k.expand)
+                k.post_cols_t = torch.from_numpy(k.post_cols)
             self._kernel_obj = k if k is not None and k.ok else None
             self._kernel_key = key
         return self._kernel_obj
@@ -482,15 +501,34 @@ class BDMSNN(nn.Module):
         numbers (``integral``; computed through torch, whose ``sqrt`` is not IEEE-exact)."""
         c = self.config
         if integral:
-            vi = vis.astype(np.intp)
-            if self._sigma_table is None or self._sigma_table.shape[0] <= self._visit_bound:
-                n = max(SIGMA_TABLE_MIN, 1 << (int(self._visit_bound) + 1).bit_length())
-                v = torch.arange(n, dtype=self.dtype)
-                self._sigma_table = (c.explore_std
-                                     / torch.sqrt(1.0 + v / c.explore_half_visits)).numpy()
-            return self._sigma_table[vi]
+            return self._sigma_lut()[vis.astype(np.intp)]
         v = torch.from_numpy(vis)
         return (c.explore_std / torch.sqrt(1.0 + v / c.explore_half_visits)).numpy()
+
+    def _sigma_lut(self) -> np.ndarray:
+        """Exploration std by whole visit count, covering every count up to the current
+        bound (computed through torch: the reference's expression)."""
+        c = self.config
+        if self._sigma_table is None or self._sigma_table.shape[0] <= self._vis.bound:
+            n = max(SIGMA_TABLE_MIN, 1 << (int(self._vis.bound) + 1).bit_length())
+            v = torch.arange(n, dtype=self.dtype)
+            self._sigma_table = (c.explore_std
+                                 / torch.sqrt(1.0 + v / c.explore_half_visits)).numpy()
+            self._sigma_ptr = ckernel.ptr(self._sigma_table)
+        return self._sigma_table
+
+    def _check_visits(self) -> np.ndarray:
+        """The visit counts as a flat float32 NumPy view; re-checks whether they are whole
+        numbers (and their bound) when torch changed them (a load, a fill)."""
+        visits_t = self.visits
+        key = (visits_t.data_ptr(), visits_t._version, visits_t.shape)
+        vf = visits_t.numpy().reshape(-1)
+        if key != self._vis.key:
+            self._vis.key = key
+            self._vis.integral = bool(vf.size == 0 or (np.array_equal(vf, np.floor(vf))
+                                                          and vf.min() >= 0))
+            self._vis.bound = float(vf.max()) if vf.size else 0.0
+        return vf
 
     def _kernel_setup(self, st: np.ndarray, k: _Kernel
                       ) -> Tuple[np.ndarray, Optional[np.ndarray], np.ndarray]:
@@ -502,20 +540,13 @@ class BDMSNN(nn.Module):
         if self._rows_cache.shape[0] != B:
             self._rows_cache = np.arange(B)
         rows = self._rows_cache
-        visits_t = self.visits
-        key = (visits_t.data_ptr(), visits_t._version, visits_t.shape)
-        vf = visits_t.numpy().reshape(-1)
-        if key != self._visits_key:          # changed by torch (load, fill): check the counts
-            self._visits_key = key
-            self._visits_integral = bool(vf.size == 0 or (np.array_equal(vf, np.floor(vf))
-                                                          and vf.min() >= 0))
-            self._visit_bound = float(vf.max()) if vf.size else 0.0
+        vf = self._check_visits()
         flat = rows * self.ns + st
         vis = vf[flat]
         explore = self.explore and c.explore_std > 0
-        sigma = self._sigma(vis, self._visits_integral) if explore else None
+        sigma = self._sigma(vis, self._vis.integral) if explore else None
         vf[flat] = vis + 1
-        self._visit_bound += 1               # NumPy writes leave the version alone
+        self._vis.bound += 1               # NumPy writes leave the version alone
         P = np.zeros((B, k.Mx), dtype=np.float32)
         for name, sign, syn, cols in k.plastic:
             weight = self.plastic[name].weight.numpy()
@@ -588,6 +619,79 @@ class BDMSNN(nn.Module):
         n_run = self._torch_loop(k, R, v, first, P, pos, sigma, phases)
         return self._kernel_readout(k, R[:n_run], first, pos)._replace(
             post_events=self._post_events(k, R, phases, n_run))
+
+    def _forward_c(self, state, k: _Kernel) -> Optional[Decision]:
+        """:meth:`forward` through the compiled kernel (``_kernel.c``: the NumPy kernel's
+        numbers, each network run until its own decision is over, so entries of network b
+        at steps >= ``steps[b]`` stay 0), or None where it does not apply (visit counts that
+        are not whole numbers: the NumPy kernel computes their std). Lean on purpose: at a
+        batch of two networks the Python around the call is most of the time."""
+        c = self.config
+        bufs = self._buffers
+        B, T, Mx = bufs["seeds"].shape[0], self.horizon, k.Mx
+        if (isinstance(state, torch.Tensor) and state.dtype == torch.int64
+                and state.device.type == "cpu" and state.is_contiguous()):
+            st = state                                # (an integer tensor has no grad)
+        else:
+            st = torch.from_numpy(np.ascontiguousarray(
+                state.detach().cpu().numpy() if isinstance(state, torch.Tensor) else state,
+                dtype=np.int64))
+        if st.shape != (B,):
+            raise ValueError(f"state must have shape ({B},); got {tuple(st.shape)}")
+        visits = bufs["visits"]
+        if (visits.data_ptr(), visits._version, visits.shape) != self._vis.key:
+            self._check_visits()
+        explore = self.explore and c.explore_std > 0
+        if explore and not self._vis.integral:
+            return None
+        if B >= ckernel.THREAD_MIN_BATCH:    # (C checks too, but per thread range)
+            lo, hi = torch.aminmax(st)
+            if int(lo) < 0 or int(hi) >= self.ns:
+                raise ValueError(f"state values must be in [0, {self.ns}); got "
+                                 f"min {int(lo)}, max {int(hi)}")
+        if explore:
+            lut = self._sigma_lut()
+            lut_p, lut_n = self._sigma_ptr, lut.shape[0]
+        else:
+            lut_p, lut_n = 0, 0
+        action = torch.empty(B, dtype=torch.int64)
+        steps = torch.empty(B, dtype=torch.int64)
+        raster = torch.empty(B, T, Mx, dtype=torch.bool)  # network-major: each network's
+        #                                 steps are contiguous (the kernel zeroes those not run)
+        silent = torch.empty(B, dtype=torch.bool)
+        spec = k.cspec
+        lib = ckernel.library()
+        args = (st.data_ptr(), visits.data_ptr(), lut_p, lut_n, spec.weights(self),
+                bufs["noise_pos"].data_ptr(), raster.data_ptr(), spec.first_ptr(B),
+                action.data_ptr(), steps.data_ptr(), silent.data_ptr())
+        ref = spec.ref
+        if B < ckernel.THREAD_MIN_BATCH:
+            n_run = bad = lib.bdm_decide(ref, B, 0, B, *args)
+        else:
+            res = ckernel.run_ranges(lambda b0, b1: lib.bdm_decide(ref, B, b0, b1, *args), B)
+            n_run, bad = max(res), min(res)
+        if bad < 0:
+            if bad == -3:
+                raise ValueError(f"state values must be in [0, {self.ns}); got {st.tolist()}")
+            raise RuntimeError(f"compiled kernel failed with code {bad} (visit counts outside "
+                               f"the exploration table, or a network too large)")
+        self._vis.bound += 1                  # the kernel counted the visit
+        # (n_run, B, Mx) and (n_run, B, k) views of the network-major raster (as_strided:
+        # one operation instead of a transpose and slices)
+        spikes = raster.as_strided((n_run, B, Mx), (Mx, T * Mx, 1))
+        if k.post_slice is not None:
+            post = raster.as_strided((n_run, B, k.post_slice.stop - k.post_slice.start),
+                                     (Mx, T * Mx, 1), k.post_slice.start)
+        else:
+            post = spikes[:, :, k.post_cols_t]
+        return Decision(action=action, steps=steps, silent=silent, state=st, spikes=spikes,
+                        columns=k.expand_t, post=post)
+
+    def kernel_post_columns(self) -> Optional[np.ndarray]:
+        """(k,) the kernel columns of :attr:`Decision.post` (the post-synaptic neurons of the
+        input state's plastic synapses), or None when the kernel does not run."""
+        k = self._kernel()
+        return None if k is None else k.post_cols
 
     def _post_events(self, k: _Kernel, R: np.ndarray,
                      phases: List[Tuple[int, Optional[np.ndarray]]], n_run: int) -> np.ndarray:
@@ -800,13 +904,17 @@ class BDMSNN(nn.Module):
         return Decision(action=torch.from_numpy(run.action), steps=torch.from_numpy(run.steps),
                         silent=torch.from_numpy(run.silent), state=torch.from_numpy(st),
                         spikes=torch.from_numpy(run.raster),
-                        columns=torch.from_numpy(k.expand[st]), post=post)
+                        columns=k.expand_t, post=post)
 
-    @torch.no_grad()
+    @no_grad
     def forward(self, state: torch.Tensor) -> Decision:
         """One decision of every network for its (B,) int64 input state."""
         k = self._kernel()
         if k is not None:
+            if k.cspec is not None:
+                out = self._forward_c(state, k)
+                if out is not None:
+                    return out
             return self._forward_kernel(state, k)
         c = self.config
         B, na = self.batch, self.na
@@ -1101,6 +1209,19 @@ class BDMSNN(nn.Module):
         return {name: p.weight.view(-1, self.ns, self.na) for name, p in self.plastic.items()}
 
 
+class _VisitBook:
+    """What the kernels know of the visit counts (a plain object: ``nn.Module`` attribute
+    writes cost several microseconds): the key (address, version, shape) they were last
+    checked at, whether they are whole numbers, and an upper bound of them."""
+
+    __slots__ = ("key", "integral", "bound")
+
+    def __init__(self) -> None:
+        self.key: Tuple = ()
+        self.integral = False
+        self.bound = 0.0
+
+
 class _Kernel:
     """The fast kernel of :class:`BDMSNN` (first-spike readout, float32, CPU): the
     sub-network that can matter for the current state, simulated with few operations per
@@ -1146,6 +1267,8 @@ class _Kernel:
         self.ns, self.na, self.N = ns, na, N
         self.ok = False
         self.reason = ""
+        self.cspec: Optional["_CSpec"] = None
+        """The compiled kernel's description (``BDMSNNConfig.compiled``), set by the network."""
         # Columns and their members (full neuron indices) for each state.
         d1, d2 = sl["StrD1"].start, sl["StrD2"].start
         if sl["STN"].start != sl["StrD2"].stop or sl["DLPFC"].start != 0:
@@ -1375,3 +1498,89 @@ class _KernelRun(NamedTuple):
     silent: np.ndarray
     post_events: Optional[np.ndarray] = None
     """(3, n) (step, network, synapse) of the rule's spikes (large batches), else None."""
+
+
+class _CSpec:
+    """The compiled kernel's description of a :class:`_Kernel` (``Spec`` of ``_kernel.c``),
+    with the arrays it points to kept alive."""
+
+    def __init__(self, net: BDMSNN, k: _Kernel, table: torch.Tensor):
+        c = net.config
+        lif = k.lif
+        keep = []
+
+        def arr(x, dtype):
+            a = np.ascontiguousarray(x, dtype=dtype)
+            keep.append(a)
+            return ckernel.ptr(a)
+
+        spec = ckernel.Spec()
+        spec.T, spec.Mx, spec.na, spec.ns = net.horizon, k.Mx, net.na, net.ns
+        spec.min_pm_step, spec.feedback = net.min_pm_step, c.feedback_steps
+        spec.ngroups = len(k.groups)
+        offs = np.cumsum([0] + [len(g[3]) for g in k.groups])[:-1]
+        spec.g_j0 = arr([g[0] for g in k.groups] or [0], np.int64)
+        spec.g_j1 = arr([g[1] for g in k.groups] or [0], np.int64)
+        spec.g_pc = arr([g[2] for g in k.groups] or [0], np.int64)
+        spec.g_off = arr(offs if len(k.groups) else [0], np.int64)
+        spec.luts = arr(np.concatenate([g[3] for g in k.groups]) if k.groups else [0.0],
+                        np.float32)
+        spec.Wx = arr(k.Wx, np.float32)
+        spec.C0 = arr(k.C0, np.float32)
+        spec.dl_on = arr(k.dl_on, np.uint8)
+        spec.pm = arr(k._pm_cols, np.int64)
+        spec.a, spec.thr = float(lif.a), float(lif.threshold)
+        spec.v_reset, spec.v_rest = float(lif.v_reset), float(lif.v_rest)
+        spec.has_floor = lif.v_floor is not None
+        spec.v_floor = float(lif.v_floor) if lif.v_floor is not None else 0.0
+        spec.gain, spec.plain = float(lif.g), bool(lif.plain)
+        spec.table = ckernel.ptr(k.table)
+        ties = (TIE_BREAK_SCALE * torch.special.ndtr(table)).numpy()  # elementwise: the
+        spec.ties = arr(ties, np.float32)                            # reference's values
+        spec.table_size, spec.window = NOISE_TABLE_SIZE, net.noise_window
+        if (k.Mx > ckernel.MAX_COLS or net.na > ckernel.MAX_ACTIONS
+                or len(k.plastic) > ckernel.MAX_PROJ):
+            raise ValueError(f"network too large for the compiled kernel: {k.Mx} columns, "
+                             f"{net.na} actions, {len(k.plastic)} plastic projections")
+        spec.nproj = len(k.plastic)
+        self.names = []
+        for p, (name, sign, syn, cols) in enumerate(k.plastic):
+            cols_a = (np.arange(cols.start, cols.stop) if isinstance(cols, slice)
+                      else np.asarray(cols))
+            spec.p_S[p] = net.plastic[name].n_synapses
+            spec.p_k[p] = syn.shape[1]
+            spec.p_syn[p] = arr(syn, np.int64)
+            spec.p_cols[p] = arr(cols_a, np.int64)
+            spec.p_sign[p] = float(sign)
+            self.names.append(name)
+        self._keep = keep
+        self._table = k.table
+        self.spec = spec
+        self.ref = ctypes.byref(spec)
+        self._wp = (ctypes.c_void_p * len(self.names))()
+        self._projs: Optional[List[PlasticProjection]] = None
+        self._w_seen: List[torch.Tensor] = []
+        self._first = np.zeros(0, dtype=np.int64)
+        self._first_ptr = 0
+
+    def first_ptr(self, batch: int) -> int:
+        """Address of a (batch,) int64 scratch array for the first PM spike steps."""
+        if self._first.shape[0] != batch:
+            self._first = np.zeros(batch, dtype=np.int64)
+            self._first_ptr = ckernel.ptr(self._first)
+        return self._first_ptr
+
+    def weights(self, net: BDMSNN) -> ctypes.Array:
+        """Pointers to the plastic weights (B, S) of ``net``, in projection order."""
+        if self._projs is None:
+            self._projs = [net.plastic[n] for n in self.names]
+        ws = [p._buffers["weight"] for p in self._projs]
+        seen = self._w_seen
+        if len(ws) != len(seen) or any(a is not b for a, b in zip(ws, seen)):
+            for name, w in zip(self.names, ws):
+                if not (w.is_contiguous() and w.dtype == torch.float32):
+                    raise ValueError(f"plastic weight {name} must be contiguous float32")
+            for p, w in enumerate(ws):
+                self._wp[p] = w.data_ptr()
+            self._w_seen = ws                      # held: no address in _wp is reused
+        return self._wp

@@ -161,6 +161,11 @@ class BDMSNNConfig:
     NumPy for small batches — or the torch fast path; see the module docstring): the same
     spikes and decisions as the plain step-by-step reference, weights equal up to
     floating-point summation order. False runs the reference (tests, benchmarks)."""
+    compiled: bool = True
+    """With the fast path on the CPU in float32: run the reduced-network kernel and the
+    rule's bookkeeping as compiled C (:mod:`snnctl.snn.ckernel`, built with the system C
+    compiler on first use) instead of NumPy. The same numbers bit for bit; only faster.
+    Without a working C compiler the NumPy code runs (a warning says why)."""
 
     def __post_init__(self) -> None:
         choices = {"rule": RULES, "readout": READOUTS, "baseline": BASELINES,
@@ -203,8 +208,9 @@ class BDMSNNConfig:
                      "braincog_elig_decay"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be in [0, 1]")
-        if not isinstance(self.learn, bool):
-            raise ValueError(f"learn={self.learn!r} must be a bool")
+        for name in ("learn", "fast_path", "compiled"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r} must be a bool")
         self.lif_params()  # validates the neuron fields
 
     def lif_params(self) -> LIFParams:

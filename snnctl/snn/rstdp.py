@@ -14,6 +14,12 @@ decision instead of several per step). Spike times: a pre-synaptic spike *arrive
 (the network's one-step delay); STDP pairs arrivals with post-synaptic spikes. A pairing on
 the same step counts as pre before post (the arrival caused the spike).
 
+On the CPU in float32 with the fast path (:meth:`RSTDPRule._fast`) the bookkeeping works on
+NumPy views of the buffers, or in the compiled kernel (``_kernel.c``: ``rule_accumulate``,
+``rule_settle_pending``, ``rule_reward_td``, ``rule_release``), which performs the same
+float32 operations in the same order: the same numbers bit for bit. Elsewhere (float64,
+another device, the reference path) it is torch.
+
 Rules:
 
 * ``snnctl`` (:class:`SnnctlRSTDP`, the paper's description):
@@ -42,6 +48,7 @@ Rules:
 
 from __future__ import annotations
 
+import ctypes
 import math
 from typing import Dict, List, Optional, Tuple
 
@@ -49,8 +56,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from . import ckernel
 from .bdm import BDMSNN, Decision
 from .config import BDMSNNConfig
+from .nograd import no_grad
 
 
 def decay_kernel(T: int, decay: float, inclusive: bool, dtype: torch.dtype,
@@ -69,8 +78,36 @@ def decay_kernel(T: int, decay: float, inclusive: bool, dtype: torch.dtype,
     return K
 
 
+def _flat_array(x, dtype, n: int, what: str) -> np.ndarray:
+    """``x`` (tensor or array-like) as a C-contiguous (n,) NumPy array of ``dtype`` (a view
+    when it already is one); a wrong size raises ``ValueError`` naming ``what``."""
+    a = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    if a.shape != (n,):
+        raise ValueError(f"{what} must have shape ({n},); got {tuple(a.shape)}")
+    if a.dtype != dtype or not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a, dtype=dtype)
+    return a
+
+
+def _stage_in(dest: np.ndarray, x, what: str) -> None:
+    """Copy ``x`` (tensor or array-like, the shape of ``dest``) into ``dest``, converting
+    as ``astype`` would; a wrong shape raises ``ValueError`` naming ``what``. Returns None."""
+    a = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    if a.shape != dest.shape:
+        raise ValueError(f"{what} must have shape {dest.shape}; got {tuple(a.shape)}")
+    np.copyto(dest, a, casting="unsafe")
+
+
+def _dopamine_decay(c: BDMSNNConfig) -> float:
+    """Per-decision dopamine decay exp(-1/tau_d) (0 when tau_d = 0: no carry-over)."""
+    return math.exp(-1.0 / c.tau_dopamine_decisions) if c.tau_dopamine_decisions > 0 else 0.0
+
+
 class RSTDPRule(nn.Module):
     """Common machinery: hooks, per-projection eligibility buffers, the last decision."""
+
+    settles_td = False
+    """The rule delivers TD errors (holds rewards until the next state: ``_settle_np``)."""
 
     def __init__(self, network: BDMSNN, config: Optional[BDMSNNConfig] = None):
         super().__init__()
@@ -139,9 +176,51 @@ class RSTDPRule(nn.Module):
             h.remove()
         self._handles = []
 
+    def _fast(self) -> bool:
+        """The CPU float32 bookkeeping (NumPy views of the buffers, or the compiled kernel)
+        applies: the fast path on the CPU in float32."""
+        e = self._buffers["elig"]
+        cached = self.__dict__.get("_fast_for")
+        if cached is not None and cached[0] is e:
+            return cached[1]
+        fast = (self.network.config.fast_path and e.device.type == "cpu"
+                and e.dtype == torch.float32)
+        self.__dict__["_fast_for"] = (e, fast)
+        return fast
+
+    def _lib(self):
+        """The compiled kernel when ``compiled`` is on and it could be built, else None."""
+        cached = self.__dict__.get("_lib_for")
+        cfg = self.network.config
+        if cached is not None and cached[0] is cfg:
+            return cached[1]
+        lib = ckernel.library() if cfg.compiled else None
+        self.__dict__["_lib_for"] = (cfg, lib)
+        return lib
+
     def _on_decision_start(self, module, inputs) -> None:
         for lst in self._pre.values():
             lst.clear()
+        if self.settles_td and self.config.baseline == "td" and self._fast():
+            B = self._buffers["has_pending"].shape[0]
+            state = inputs[0]
+            lib = self._lib()
+            if (lib is not None and isinstance(state, torch.Tensor) and state.shape == (B,)
+                    and state.dtype == torch.int64 and state.device.type == "cpu"
+                    and state.is_contiguous()):
+                lib.rule_settle_pending(self._rule_spec(), 0, B, state.data_ptr())
+                return
+            state = state.numpy() if isinstance(state, torch.Tensor) else np.asarray(state)
+            if state.shape != (B,) or state.dtype.kind not in "iu":
+                return                        # the forward raises the error
+            state = np.ascontiguousarray(state, dtype=np.int64)
+            if lib is not None:
+                lib.rule_settle_pending(self._rule_spec(), 0, B, ckernel.ptr(state))
+                return
+            hp = self.has_pending.numpy()
+            if hp.any():
+                self._settle_np(hp.copy(), state)
+            return
         if bool(self.has_pending.any()):
             # The state of this decision is the s' of the pending reward's decision.
             state = torch.as_tensor(inputs[0], dtype=torch.int64, device=self.dopamine.device)
@@ -157,7 +236,7 @@ class RSTDPRule(nn.Module):
         no STDP (0 * trace = 0 exactly): the decision then only adds to these k synapses and
         only decays the others, with the same result."""
         net = self.network
-        key = (net.config.fast_path, net.ns, str(self.pre_cols.device))
+        key = (net.config.fast_path, net.ns, self._buffers["pre_cols"].device)
         if self._active_key == key:
             return self._active
         self._active, self._active_key = None, key
@@ -172,13 +251,16 @@ class RSTDPRule(nn.Module):
         self._active = torch.stack(rows)
         return self._active
 
-    @torch.no_grad()
+    @no_grad
     def _on_decision_end(self, module, inputs, out: Decision) -> None:
         active = self._active_synapses()
-        if out.post is not None and active is not None and self.elig.device.type == "cpu":
+        if (out.post is not None and active is not None
+                and self._buffers["elig"].device.type == "cpu"):
             # The network's kernel hands over exactly the spikes the rule reads: the
             # post-synaptic neurons of the input state's synapses, in the order of ``active``
             # (projections in order, then synapses); their arrivals are the DLPFC train.
+            if self._accumulate_c(out, active):
+                return
             st = out.state.numpy()
             self._accumulate_shared(self._arrival_train(self.network.horizon), out.post,
                                     out.steps, torch.from_numpy(active.numpy()[st]))
@@ -204,6 +286,12 @@ class RSTDPRule(nn.Module):
         self.last_state.copy_(out.state)
         self.last_action.copy_(out.action)
         self.has_decision.fill_(True)
+
+    def _accumulate_c(self, out: Decision, active: torch.Tensor) -> bool:
+        """The kernel's decision folded into the eligibility by the compiled kernel
+        (``rule_accumulate``: the NumPy bookkeeping's numbers); False where it does not
+        apply (no compiled kernel, the NumPy kernel's sparse spikes, another rule)."""
+        return False
 
     def _arrival_train(self, T: int) -> torch.Tensor:
         """(T,) arrivals at the current state's synapses: the DLPFC train one step late."""
@@ -240,13 +328,7 @@ class RSTDPRule(nn.Module):
         if post.device.type != "cpu":
             G = self._shared_G(pre, steps)[:Tp]
             return torch.einsum("tb,tbj->bj", G, post.to(G.dtype))
-        key = (pre.data_ptr(), pre.shape[0], self.dopamine.dtype)
-        cache = self.__dict__.get("_G_tables")
-        if cache is None or cache[0] != key:
-            n = torch.arange(pre.shape[0] + 1, device=pre.device)
-            cache = (key, self._shared_G(pre, n).T.contiguous().numpy())   # (T + 1, T)
-            self.__dict__["_G_tables"] = cache
-        G = cache[1]
+        G = self._G_table(pre)
         B, k = post.shape[1], post.shape[2]
         if post.is_sparse:                                   # the spikes' coordinates
             t, b, j = post._indices().numpy()
@@ -256,6 +338,17 @@ class RSTDPRule(nn.Module):
             t, j = np.divmod(r, k)
         delta = np.bincount(b * k + j, weights=G[steps.numpy()[b], t], minlength=B * k)
         return torch.from_numpy(delta.reshape(B, k).astype(G.dtype))
+
+    def _G_table(self, pre: torch.Tensor) -> np.ndarray:
+        """(T + 1, T) float :meth:`_shared_G` of every step count 0..T for arrivals ``pre``
+        (T,) on the CPU: row n is G of a network that ran n steps (cached per train)."""
+        key = (pre.data_ptr(), pre.shape[0], self.dopamine.dtype)
+        cache = self.__dict__.get("_G_tables")
+        if cache is None or cache[0] != key:
+            n = torch.arange(pre.shape[0] + 1, device=pre.device)
+            cache = (key, self._shared_G(pre, n).T.contiguous().numpy())   # (T + 1, T)
+            self.__dict__["_G_tables"] = cache
+        return cache[1]
 
     def _arange(self, T: int) -> torch.Tensor:
         if self._ar.numel() < T:
@@ -314,6 +407,8 @@ class RSTDPRule(nn.Module):
         if r.shape != self.dopamine.shape:
             raise ValueError(f"reward must have shape {tuple(self.dopamine.shape)}; "
                              f"got {tuple(r.shape)}")
+        if mask is not None:
+            mask = torch.as_tensor(mask, dtype=torch.bool, device=self.dopamine.device)
         active = self.has_decision if mask is None else (self.has_decision & mask)
         return r, active
 
@@ -321,7 +416,9 @@ class RSTDPRule(nn.Module):
                terminal: Optional[torch.Tensor] = None) -> None:
         """Deliver reward ``r`` (B,) for the last decision; rows where ``mask`` is False skip.
 
-        ``terminal`` (B,) bool: the reward ended the row's episode (no next state)."""
+        ``terminal`` (B,) bool: the reward ended the row's episode (no next state). Each may
+        be a tensor or an array (converted to the rule's dtype / bool); a wrong shape raises
+        ``ValueError``."""
         raise NotImplementedError
 
     def _settle(self, rows: torch.Tensor, next_state: Optional[torch.Tensor]) -> None:
@@ -329,11 +426,18 @@ class RSTDPRule(nn.Module):
         each row (None: terminal, no next state)."""
         raise NotImplementedError
 
+    def _settle_np(self, rows: np.ndarray, next_state: Optional[np.ndarray]) -> None:
+        """:meth:`_settle` on NumPy arrays (the CPU float32 bookkeeping, :meth:`_fast`);
+        ``rows`` must not be a view of ``has_pending``."""
+        raise NotImplementedError
+
 
 class SnnctlRSTDP(RSTDPRule):
     """snnctl's R-STDP: STDP +/-, eligibility across decisions, dopamine with decay."""
 
-    @torch.no_grad()
+    settles_td = True
+
+    @no_grad
     def _accumulate(self, pre, post, steps, syn=None) -> None:
         c = self.config
         T = pre.shape[0]
@@ -366,7 +470,46 @@ class SnnctlRSTDP(RSTDPRule):
         G = w * (c.a_plus * x_pre)[:, None]
         return G.sub_(self._kernel(T, g_minus, False).T @ (w * (c.a_minus * pre)[:, None]))
 
-    @torch.no_grad()
+    def _accumulate_c(self, out: Decision, active: torch.Tensor) -> bool:
+        lib = self._lib()
+        if (lib is None or out.columns is None or out.post is None or out.post.is_sparse
+                or not self._fast()):
+            return False
+        spikes = out.spikes
+        if spikes.dtype != torch.bool or spikes.stride(2) != 1:
+            return False
+        net = self.network
+        k = net._kernel_obj
+        bufs = self._buffers
+        key = (id(k), id(active), tuple(map(id, bufs.values())))
+        cache = self.__dict__.get("_acc_cache")
+        if cache is None or cache[0] != key:
+            c = self.config
+            T = net.horizon
+            G = self._G_table(self._arrival_train(T))
+            carry = self._powers(math.exp(-c.dt_steps / c.tau_elig_steps), T + 2).numpy()
+            act = np.ascontiguousarray(active.numpy(), dtype=np.int64)
+            cols = np.ascontiguousarray(k.post_cols, dtype=np.int64)
+            e = bufs["elig"]
+            ptr = ckernel.ptr
+            spec = ckernel.AccSpec(cols.shape[0], ptr(cols), ptr(act), ptr(G), T, ptr(carry),
+                                   e.data_ptr(), e.shape[1], bufs["last_state"].data_ptr(),
+                                   bufs["last_action"].data_ptr(),
+                                   bufs["has_decision"].data_ptr())
+            # (the arrays and tensors it points to are held with it)
+            cache = (key, ctypes.byref(spec), (spec, G, carry, act, cols, list(bufs.values())))
+            self.__dict__["_acc_cache"] = cache
+        ref = cache[1]
+        B = out.state.shape[0]
+        args = (out.state.data_ptr(), out.steps.data_ptr(), out.action.data_ptr(),
+                spikes.data_ptr(), spikes.shape[0], spikes.stride(0), spikes.stride(1))
+        if B < ckernel.THREAD_MIN_BATCH:
+            lib.rule_accumulate(ref, 0, B, *args)
+        else:
+            ckernel.run_ranges(lambda b0, b1: lib.rule_accumulate(ref, b0, b1, *args), B)
+        return True
+
+    @no_grad
     def _accumulate_shared(self, pre, post, steps, syn) -> None:
         c = self.config
         T = pre.shape[0]
@@ -380,10 +523,13 @@ class SnnctlRSTDP(RSTDPRule):
         else:
             self.elig.mul_(carry[:, None]).scatter_add_(1, syn, delta)
 
-    @torch.no_grad()
+    @no_grad
     def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None,
                terminal: Optional[torch.Tensor] = None) -> None:
         c = self.config
+        if c.baseline == "td" and self._fast():
+            self._reward_td_fast(r, mask, terminal)
+            return
         r, active = self._reward_rows(r, mask)
         if c.baseline == "td":
             # The TD error needs V(s'): kept until the next decision names s' (the forward
@@ -405,7 +551,7 @@ class SnnctlRSTDP(RSTDPRule):
             release = r
         self._release(release, active)
 
-    @torch.no_grad()
+    @no_grad
     def _settle(self, rows: torch.Tensor, next_state: Optional[torch.Tensor]) -> None:
         c = self.config
         g = c.td_discount
@@ -423,12 +569,141 @@ class SnnctlRSTDP(RSTDPRule):
         self.has_pending.logical_and_(rows.logical_not())
         self._release(td[:, 0], rows)
 
-    @torch.no_grad()
-    def _release(self, release: torch.Tensor, active: torch.Tensor) -> None:
-        """Dopamine d <- d*exp(-1/tau_d) + release on ``active`` rows; dw = eta*sign*d*c."""
+    def _rule_spec(self):
+        """ctypes reference to the compiled kernel's ``RuleSpec`` of the current buffers
+        (rebuilt when a buffer or weight tensor was replaced: resize, ``.to()``)."""
+        projs = self.__dict__.get("_projs")
+        if projs is None:
+            projs = [self.network.plastic[n] for n in self.names]
+            self.__dict__["_projs"] = projs
+        bufs = self._buffers
+        key = (tuple(map(id, bufs.values())), [id(p._buffers["weight"]) for p in projs])
+        cache = self.__dict__.get("_rule_spec_cache")
+        if cache is not None and cache[0] == key:
+            return cache[1]
+        c, net = self.config, self.network
+        r = ckernel.RuleSpec()
+        r.ns, r.S, r.nproj = bufs["baseline"].shape[1], bufs["elig"].shape[1], len(projs)
+        for field, name in (("V", "baseline"), ("pending", "pending_reward"),
+                            ("dopamine", "dopamine"), ("elig", "elig"),
+                            ("has_pending", "has_pending"), ("has_decision", "has_decision"),
+                            ("last_state", "last_state")):
+            t = bufs[name]
+            if not t.is_contiguous():
+                raise ValueError(f"rule buffer {name} must be contiguous")
+            setattr(r, field, t.data_ptr())
+        r.one_minus_g, r.g = 1.0 - c.td_discount, c.td_discount
+        r.rate, r.lr = c.baseline_rate, c.learning_rate
+        r.decay = _dopamine_decay(c)
+        for i, (n, p) in enumerate(zip(self.names, projs)):
+            w = p._buffers["weight"]
+            if not (w.is_contiguous() and w.dtype == torch.float32):
+                raise ValueError(f"plastic weight {n} must be contiguous float32")
+            r.weights[i], r.p_S[i], r.p_off[i] = w.data_ptr(), p.n_synapses, self._offsets[n]
+            r.p_sign[i] = float(net.dopamine_sign[n])
+            r.p_wmin[i], r.p_wmax[i] = p.w_min, p.w_max
+        ref = ctypes.byref(r)
+        # The tensors are held with the spec, so that no address in it can be reused.
+        self.__dict__["_rule_spec_cache"] = (key, ref, r, list(bufs.values()),
+                                             [p._buffers["weight"] for p in projs])
+        return ref
+
+    def _reward_td_fast(self, r, mask, terminal) -> None:
+        """:meth:`reward` with the TD baseline on the CPU float32 bookkeeping."""
+        B = self._buffers["dopamine"].shape[0]
+        lib = self._lib()
+        if lib is not None:
+            stage = self.__dict__.get("_stage")
+            if stage is None or stage[0] != B:
+                # Persistent inputs of rule_reward_td (a tensor's address costs far less
+                # to read than a NumPy array's): reward, mask, terminal.
+                ts = (torch.empty(B, dtype=torch.float32), torch.empty(B, dtype=torch.bool),
+                      torch.empty(B, dtype=torch.bool))
+                stage = (B, [t.numpy() for t in ts], [t.data_ptr() for t in ts], ts)
+                self.__dict__["_stage"] = stage
+            _, arrs, ptrs, _ = stage
+            _stage_in(arrs[0], r, "reward")
+            mp = tp = 0                                   # NULL: no mask / no terminal
+            if mask is not None:
+                _stage_in(arrs[1], mask, "mask")
+                mp = ptrs[1]
+            if terminal is not None:
+                _stage_in(arrs[2], terminal, "terminal")
+                tp = ptrs[2]
+            lib.rule_reward_td(self._rule_spec(), 0, B, ptrs[0], mp, tp)
+            return
+        r = _flat_array(r, np.float32, B, "reward")
+        m = None if mask is None else _flat_array(mask, np.bool_, B, "mask")
+        term = None if terminal is None else _flat_array(terminal, np.bool_, B, "terminal")
+        act = self.has_decision.numpy() if m is None else self.has_decision.numpy() & m
+        pend, hp = self.pending_reward.numpy(), self.has_pending.numpy()
+        np.copyto(pend, r, where=act)
+        hp |= act
+        if term is not None:
+            term = term & hp
+            if term.any():
+                self._settle_np(term, None)
+
+    def _settle_np(self, rows: np.ndarray, next_state: Optional[np.ndarray]) -> None:
+        # The same TD error and critic update as _settle, in float32 NumPy operations
+        # (each rounded once, in this order: the compiled kernel's settle_row).
+        c = self.config
+        g = np.float32(c.td_discount)
+        one_minus_g = np.float32(1.0 - c.td_discount)
+        rate = np.float32(c.baseline_rate)
+        V, pend = self.baseline.numpy(), self.pending_reward.numpy()
+        hp, ls = self.has_pending.numpy(), self.last_state.numpy()
+        ns = V.shape[1]
+        td = np.zeros(rows.shape[0], dtype=np.float32)
+        idx = np.flatnonzero(rows)
+        last = ls[idx]
+        vs = V[idx, last]
+        t = pend[idx] * one_minus_g
+        if next_state is not None:
+            nxt = np.clip(next_state[idx], 0, ns - 1)
+            t = t + V[idx, nxt] * g
+        t = t - vs
+        V[idx, last] = vs + t * rate
+        hp[idx] = False
+        td[idx] = t
+        self._release_np(td, rows)
+
+    def _release_np(self, release: np.ndarray, rows: np.ndarray) -> None:
+        """:meth:`_release` on NumPy arrays (float32 operations in the order of the
+        compiled kernel's ``release_row``)."""
         c = self.config
         net = self.network
-        g_d = math.exp(-1.0 / c.tau_dopamine_decisions) if c.tau_dopamine_decisions > 0 else 0.0
+        g_d = np.float32(_dopamine_decay(c))
+        lr = np.float32(c.learning_rate)
+        d, e = self.dopamine.numpy(), self.elig.numpy()
+        idx = np.flatnonzero(rows)
+        dd = d[idx] * g_d + release[idx]
+        d[idx] = dd
+        scale = dd * lr
+        for n in self.names:
+            p = net.plastic[n]
+            w = p.weight.numpy()
+            o = self._offsets[n]
+            sc = scale * np.float32(net.dopamine_sign[n])
+            x = w[idx] + sc[:, None] * e[idx, o:o + p.n_synapses]
+            w[idx] = np.minimum(np.maximum(x, np.float32(p.w_min)), np.float32(p.w_max))
+
+    @no_grad
+    def _release(self, release: torch.Tensor, active: torch.Tensor) -> None:
+        """Dopamine d <- d*exp(-1/tau_d) + release on ``active`` rows; dw = eta*sign*d*c."""
+        if self._fast():
+            rel = np.ascontiguousarray(release.numpy(), dtype=np.float32)
+            act = np.ascontiguousarray(active.numpy(), dtype=np.bool_)
+            lib = self._lib()
+            if lib is not None:
+                lib.rule_release(self._rule_spec(), 0, act.shape[0], ckernel.ptr(act),
+                                 ckernel.ptr(rel))
+            else:
+                self._release_np(rel, act)
+            return
+        c = self.config
+        net = self.network
+        g_d = _dopamine_decay(c)
         d = self.dopamine
         d.copy_(torch.where(active, d * g_d + release, d))
         scale = (d * active.to(d.dtype)).mul_(c.learning_rate)[:, None]
@@ -441,7 +716,7 @@ class SnnctlRSTDP(RSTDPRule):
 class BraincogRSTDP(RSTDPRule):
     """The reference (BrainCog) rule with its NaN faults fixed; traces reset every decision."""
 
-    @torch.no_grad()
+    @no_grad
     def _accumulate(self, pre, post, steps, syn=None) -> None:
         c = self.config
         T = pre.shape[0]
@@ -459,7 +734,7 @@ class BraincogRSTDP(RSTDPRule):
         x = self._kernel(T, c.braincog_trace_decay, True) @ pre                   # (T,)
         return self._decision_weights(c.braincog_elig_decay, steps, T) * x[:, None]
 
-    @torch.no_grad()
+    @no_grad
     def _accumulate_shared(self, pre, post, steps, syn) -> None:
         delta = self._shared_delta(pre, post, steps)
         if self.elig.device.type == "cpu":
@@ -469,7 +744,7 @@ class BraincogRSTDP(RSTDPRule):
         else:
             self.elig.zero_().scatter_(1, syn, delta)
 
-    @torch.no_grad()
+    @no_grad
     def reward(self, r: torch.Tensor, mask: Optional[torch.Tensor] = None,
                terminal: Optional[torch.Tensor] = None) -> None:
         c = self.config
