@@ -17,12 +17,16 @@
  * floating-point contraction (-ffp-contract=off: a fused multiply-add rounds once) and
  * without -ffast-math.
  */
+#include <math.h>
 #include <stdint.h>
 #include <string.h>
 
 #define MAX_COLS 64
 #define MAX_ACTIONS 8
 #define MAX_PROJ 4
+
+/* Four floats: GCC/Clang vector extension (SSE / NEON), IEEE float adds lane by lane. */
+typedef float v4f __attribute__((vector_size(16)));
 
 typedef struct {
     int64_t T;            /* horizon: steps of a decision at most */
@@ -34,8 +38,9 @@ typedef struct {
     int64_t ngroups;      /* columns whose input is read from a table */
     const int64_t *g_j0, *g_j1, *g_pc, *g_off;
     const float *luts;
-    const float *Wx;      /* (Mx, Mx) row-major: pre, post */
-    const float *C0;      /* (Mx,) constant current */
+    int64_t W;            /* padded column count: 20, 24, 32 or MAX_COLS */
+    const float *Wp;      /* (Mx, W) row-major: pre, post (columns >= Mx zero) */
+    const float *C0p;     /* (W,) constant current (0 beyond Mx) */
     const uint8_t *dl_on; /* (T,) DLPFC train */
     const int64_t *pm;    /* (na,) PM columns */
     /* LIF (NumpyLIF.step) */
@@ -67,19 +72,152 @@ typedef struct {
 
 static int64_t wrap(int64_t i, int64_t n) { return i % n; }
 
-/* Returns the largest step count of the range; nothing is changed and it returns -1 if a
- * visit count is outside the exploration table, -2 if the network is too large, -3 if a
- * state is out of range. */
+/* One network's decision (the body of bdm_decide). W is the padded column count (a constant
+ * at each call site, so that the compiler unrolls and vectorises the column loops); columns
+ * Mx..W-1 have no weights, no current and never fire. Returns the steps run. */
+static inline int64_t run_network(const Spec *k, const int64_t W, int64_t b, int64_t st,
+                                  float sigma, int use_noise, float *const *weights,
+                                  int64_t *pos, uint8_t *Rb, int64_t *first, int64_t *action,
+                                  uint8_t *silent)
+{
+    const int64_t T = k->T, Mx = k->Mx, na = k->na;
+    float v[MAX_COLS], cur[MAX_COLS], P[MAX_COLS], cn[MAX_ACTIONS];
+    uint8_t spk[MAX_COLS + 8];
+    memset(spk, 0, sizeof spk);   /* (read 8 at a time; columns >= W stay 0) */
+    uint64_t fired = 0;                     /* the previous step's spiking columns (bits) */
+    /* plastic current of the state's striatal columns (0 elsewhere) */
+    for (int64_t j = 0; j < W; j++)
+        P[j] = 0.0f;
+    for (int64_t p = 0; p < k->nproj; p++) {
+        const int64_t kp = k->p_k[p];
+        const float *w = weights[p] + b * k->p_S[p];
+        for (int64_t i = 0; i < kp; i++)
+            P[k->p_cols[p][i]] = w[k->p_syn[p][st * kp + i]] * k->p_sign[p];
+    }
+    for (int64_t j = 0; j < W; j++)
+        v[j] = 0.0f;
+    const int64_t pb = pos[b];
+    /* this decision's noise window: one contiguous run of the table unless it wraps */
+    const float *noise = NULL;
+    if (use_noise && pb + T * na <= k->table_size)
+        noise = k->table + pb;
+    const float thr = k->thr, v_reset = k->v_reset;
+    const float floor_ = k->has_floor ? k->v_floor : -INFINITY;   /* -inf: no floor */
+    int64_t f = -1, n = T;
+    for (int64_t t = 0; t < T; t++) {
+        /* constant current plus exploration noise of the action columns (0 + noise) */
+        for (int64_t a = 0; a < na; a++)
+            cn[a] = use_noise ? k->C0p[a] + (noise != NULL ? noise[t * na + a]
+                                             : k->table[wrap(pb + t * na + a, k->table_size)])
+                                            * sigma
+                              : k->C0p[a];
+        if (t == 0) {
+            for (int64_t j = 0; j < W; j++)
+                cur[j] = k->C0p[j];
+            for (int64_t a = 0; a < na; a++)
+                cur[a] = cn[a];
+        } else {
+            float acc[MAX_COLS];
+            for (int64_t j = 0; j < W; j++)
+                acc[j] = 0.0f;
+            for (uint64_t m = fired; m != 0; m &= m - 1) {     /* each spiking column */
+                const float *row = k->Wp + __builtin_ctzll(m) * W;
+                for (int64_t j = 0; j < W; j += 4) {   /* exact sums (checked by _Kernel) */
+                    v4f x, y;
+                    memcpy(&x, acc + j, sizeof x);
+                    memcpy(&y, row + j, sizeof y);
+                    x += y;
+                    memcpy(acc + j, &x, sizeof x);
+                }
+            }
+            for (int64_t g = 0; g < k->ngroups; g++) {
+                const float val = k->luts[k->g_off[g] + (int64_t)acc[k->g_pc[g]]];
+                for (int64_t j = k->g_j0[g]; j < k->g_j1[g]; j++)
+                    acc[j] = val;
+            }
+            for (int64_t j = 0; j < W; j++)
+                cur[j] = acc[j] + k->C0p[j];
+            for (int64_t a = 0; a < na; a++)
+                cur[a] = acc[a] + cn[a];
+            if (k->dl_on[t - 1])
+                for (int64_t j = 0; j < W; j++)
+                    cur[j] = cur[j] + P[j];
+        }
+        /* LIF (NumpyLIF.step): float32 leak, float64 sum of the input, rounded once */
+        if (k->plain && k->v_rest == 0.0f) {
+            for (int64_t j = 0; j < W; j++)
+                v[j] = v[j] + cur[j];
+        } else if (k->v_rest == 0.0f) {
+            for (int64_t j = 0; j < W; j++)
+                v[j] = (float)((double)cur[j] * k->gain + (double)(v[j] * k->a));
+        } else {
+            for (int64_t j = 0; j < W; j++)
+                v[j] = (float)((double)cur[j] * k->gain
+                               + (double)((v[j] - k->v_rest) * k->a + k->v_rest));
+        }
+        for (int64_t j = 0; j < W; j++) {        /* threshold, reset, floor: branch-free */
+            const int s = v[j] > thr;
+            float x = s ? v_reset : v[j];
+            x = x < floor_ ? floor_ : x;
+            v[j] = x;
+            spk[j] = (uint8_t)s;
+        }
+        /* the spike bytes (0/1) packed into bits, 8 columns per multiply: the product
+         * moves byte i's bit to bit 56 + i (no two partial products overlap) */
+        fired = 0;
+        for (int64_t j = 0; j < W; j += 8) {
+            uint64_t word;
+            memcpy(&word, spk + j, sizeof word);
+            fired |= ((word * 0x0102040810204080ULL) >> 56) << j;
+        }
+        memcpy(Rb + t * Mx, spk, (size_t)Mx);
+        if (fired && f < 0 && t >= k->min_pm_step) {
+            for (int64_t a = 0; a < na; a++)
+                if (spk[k->pm[a]]) {
+                    f = t;
+                    break;
+                }
+        }
+        if (f >= 0 && t + 1 >= f + 1 + k->feedback) {
+            n = t + 1;
+            break;
+        }
+    }
+    /* readout: the first PM spike's action, ties (and a silent network) at random */
+    int64_t best = 0;
+    float best_val = 0.0f;
+    for (int64_t a = 0; a < na; a++) {
+        float c = 0.0f;
+        if (f >= 0)
+            c = (float)Rb[f * Mx + k->pm[a]];
+        const float val = c + k->ties[wrap(pb + T * na + a, k->table_size)];
+        if (a == 0 || val > best_val) {
+            best = a;
+            best_val = val;
+        }
+    }
+    memset(Rb + n * Mx, 0, (size_t)((T - n) * Mx));   /* steps not run */
+    first[b] = f;
+    action[b] = best;
+    silent[b] = f < 0;
+    pos[b] = wrap(pb + k->window, k->table_size);
+    return n;
+}
+
+/* One decision of the networks b0 <= b < b1. Returns the largest step count of the range;
+ * nothing is changed and it returns -1 if a visit count is outside the exploration table,
+ * -2 if the network is too large, -3 if a state is out of range. */
 int64_t bdm_decide(const Spec *k, int64_t B, int64_t b0, int64_t b1, const int64_t *state,
                    float *visits, const float *sigma_lut, int64_t sigma_len,
                    float *const *weights, int64_t *pos, uint8_t *R, int64_t *first,
                    int64_t *action, int64_t *steps, uint8_t *silent)
 {
-    const int64_t T = k->T, Mx = k->Mx, na = k->na, ns = k->ns;
-    float v[MAX_COLS], cur[MAX_COLS], acc[MAX_COLS], P[MAX_COLS], Cn[MAX_COLS];
-    uint8_t prev[MAX_COLS];
+    const int64_t T = k->T, Mx = k->Mx, ns = k->ns;
     int64_t n_run = 0;
-    if (Mx > MAX_COLS || na > MAX_ACTIONS || k->nproj > MAX_PROJ)
+    (void)B;
+    if (Mx > k->W || !(k->W == 20 || k->W == 24 || k->W == 32 || k->W == MAX_COLS)
+        || k->na > MAX_ACTIONS
+        || k->nproj > MAX_PROJ)
         return -2;
     for (int64_t b = b0; b < b1; b++)
         if (state[b] < 0 || state[b] >= ns)
@@ -98,113 +236,20 @@ int64_t bdm_decide(const Spec *k, int64_t B, int64_t b0, int64_t b1, const int64
         if (sigma_lut != NULL)
             sigma = sigma_lut[(int64_t)*vis];
         *vis = *vis + 1.0f;
-        /* plastic current of the state's striatal columns (0 elsewhere) */
-        for (int64_t j = 0; j < Mx; j++)
-            P[j] = 0.0f;
-        for (int64_t p = 0; p < k->nproj; p++) {
-            const int64_t kp = k->p_k[p];
-            const float *w = weights[p] + b * k->p_S[p];
-            for (int64_t i = 0; i < kp; i++)
-                P[k->p_cols[p][i]] = w[k->p_syn[p][st * kp + i]] * k->p_sign[p];
-        }
-        for (int64_t j = 0; j < Mx; j++) {
-            v[j] = 0.0f;
-            prev[j] = 0;
-        }
-        const int64_t pb = pos[b];
         uint8_t *Rb = R + b * T * Mx;         /* this network's (T, Mx) spikes */
-        /* this decision's noise window: one contiguous run of the table unless it wraps */
-        const float *noise = NULL;
-        if (sigma_lut != NULL && pb + T * na <= k->table_size)
-            noise = k->table + pb;
-        int64_t f = -1, n = T;
-        for (int64_t t = 0; t < T; t++) {
-            for (int64_t j = 0; j < Mx; j++)
-                Cn[j] = k->C0[j];
-            if (sigma_lut != NULL)
-                for (int64_t a = 0; a < na; a++)
-                    Cn[a] = k->C0[a] + (noise != NULL ? noise[t * na + a]
-                                        : k->table[wrap(pb + t * na + a, k->table_size)])
-                                       * sigma;
-            if (t == 0) {
-                for (int64_t j = 0; j < Mx; j++)
-                    cur[j] = Cn[j];
-            } else {
-                for (int64_t j = 0; j < Mx; j++)
-                    acc[j] = 0.0f;
-                for (int64_t i = 0; i < Mx; i++) {
-                    if (!prev[i])
-                        continue;
-                    const float *row = k->Wx + i * Mx;
-                    for (int64_t j = 0; j < Mx; j++)
-                        acc[j] += row[j];   /* exact sums (checked by _Kernel) */
-                }
-                for (int64_t g = 0; g < k->ngroups; g++) {
-                    const float val = k->luts[k->g_off[g] + (int64_t)acc[k->g_pc[g]]];
-                    for (int64_t j = k->g_j0[g]; j < k->g_j1[g]; j++)
-                        acc[j] = val;
-                }
-                if (k->dl_on[t - 1])
-                    for (int64_t j = 0; j < Mx; j++)
-                        cur[j] = (acc[j] + Cn[j]) + P[j];
-                else
-                    for (int64_t j = 0; j < Mx; j++)
-                        cur[j] = acc[j] + Cn[j];
-            }
-            if (k->plain && k->v_rest == 0.0f) {
-                for (int64_t j = 0; j < Mx; j++)
-                    v[j] = v[j] + cur[j];
-            } else if (k->v_rest == 0.0f) {
-                for (int64_t j = 0; j < Mx; j++)
-                    v[j] = (float)((double)cur[j] * k->gain + (double)(v[j] * k->a));
-            } else {
-                for (int64_t j = 0; j < Mx; j++)
-                    v[j] = (float)((double)cur[j] * k->gain
-                                   + (double)((v[j] - k->v_rest) * k->a + k->v_rest));
-            }
-            uint8_t *out = Rb + t * Mx;
-            int any = 0;
-            for (int64_t j = 0; j < Mx; j++) {
-                const uint8_t spk = v[j] > k->thr;
-                float x = spk ? k->v_reset : v[j];
-                if (k->has_floor && x < k->v_floor)
-                    x = k->v_floor;
-                v[j] = x;
-                out[j] = spk;
-                prev[j] = spk;
-                any |= spk;
-            }
-            if (any && f < 0 && t >= k->min_pm_step) {
-                for (int64_t a = 0; a < na; a++)
-                    if (out[k->pm[a]]) {
-                        f = t;
-                        break;
-                    }
-            }
-            if (f >= 0 && t + 1 >= f + 1 + k->feedback) {
-                n = t + 1;
-                break;
-            }
+        const int noise = sigma_lut != NULL;
+        int64_t n;
+        switch (k->W) {       /* one unrolled copy per padded width */
+        case 20: n = run_network(k, 20, b, st, sigma, noise, weights, pos, Rb, first, action,
+                                 silent); break;
+        case 24: n = run_network(k, 24, b, st, sigma, noise, weights, pos, Rb, first, action,
+                                 silent); break;
+        case 32: n = run_network(k, 32, b, st, sigma, noise, weights, pos, Rb, first, action,
+                                 silent); break;
+        default: n = run_network(k, MAX_COLS, b, st, sigma, noise, weights, pos, Rb, first,
+                                 action, silent); break;
         }
-        /* readout: the first PM spike's action, ties (and a silent network) at random */
-        int64_t best = 0;
-        float best_val = 0.0f;
-        for (int64_t a = 0; a < na; a++) {
-            float c = 0.0f;
-            if (f >= 0)
-                c = (float)Rb[f * Mx + k->pm[a]];
-            const float val = c + k->ties[wrap(pb + T * na + a, k->table_size)];
-            if (a == 0 || val > best_val) {
-                best = a;
-                best_val = val;
-            }
-        }
-        memset(Rb + n * Mx, 0, (size_t)((T - n) * Mx));   /* steps not run */
-        first[b] = f;
-        action[b] = best;
         steps[b] = n;
-        silent[b] = f < 0;
-        pos[b] = wrap(pb + k->window, k->table_size);
         if (n > n_run)
             n_run = n;
     }

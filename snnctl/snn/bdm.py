@@ -1525,8 +1525,16 @@ class _CSpec:
         spec.g_off = arr(offs if len(k.groups) else [0], np.int64)
         spec.luts = arr(np.concatenate([g[3] for g in k.groups]) if k.groups else [0.0],
                         np.float32)
-        spec.Wx = arr(k.Wx, np.float32)
-        spec.C0 = arr(k.C0, np.float32)
+        if (k.Mx > ckernel.MAX_COLS or net.na > ckernel.MAX_ACTIONS
+                or len(k.plastic) > ckernel.MAX_PROJ):
+            raise ValueError(f"network too large for the compiled kernel: {k.Mx} columns, "
+                             f"{net.na} actions, {len(k.plastic)} plastic projections")
+        W = next(w for w in ckernel.WIDTHS if w >= k.Mx)
+        Wp = np.zeros((k.Mx, W), dtype=np.float32)
+        Wp[:, :k.Mx] = k.Wx
+        C0p = np.zeros(W, dtype=np.float32)
+        C0p[:k.Mx] = k.C0
+        spec.W, spec.Wp, spec.C0p = W, arr(Wp, np.float32), arr(C0p, np.float32)
         spec.dl_on = arr(k.dl_on, np.uint8)
         spec.pm = arr(k._pm_cols, np.int64)
         spec.a, spec.thr = float(lif.a), float(lif.threshold)
@@ -1538,10 +1546,6 @@ class _CSpec:
         ties = (TIE_BREAK_SCALE * torch.special.ndtr(table)).numpy()  # elementwise: the
         spec.ties = arr(ties, np.float32)                            # reference's values
         spec.table_size, spec.window = NOISE_TABLE_SIZE, net.noise_window
-        if (k.Mx > ckernel.MAX_COLS or net.na > ckernel.MAX_ACTIONS
-                or len(k.plastic) > ckernel.MAX_PROJ):
-            raise ValueError(f"network too large for the compiled kernel: {k.Mx} columns, "
-                             f"{net.na} actions, {len(k.plastic)} plastic projections")
         spec.nproj = len(k.plastic)
         self.names = []
         for p, (name, sign, syn, cols) in enumerate(k.plastic):

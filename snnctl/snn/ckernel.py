@@ -46,6 +46,9 @@ THREAD_MIN_BATCH = 1024
 """Batches of at least this many networks are split over several threads."""
 MAX_COLS, MAX_ACTIONS, MAX_PROJ = 64, 8, 4
 """Limits of the C code (``_kernel.c``): kernel columns, actions, plastic projections."""
+WIDTHS = (20, 24, 32, MAX_COLS)
+"""Column counts the C code has an unrolled, vectorised copy for: a network's kernel columns
+are padded to the first that holds them."""
 
 I64, F32, VP = ctypes.c_int64, ctypes.c_float, ctypes.c_void_p
 
@@ -57,7 +60,7 @@ class Spec(ctypes.Structure):
         ("T", I64), ("Mx", I64), ("na", I64), ("ns", I64), ("min_pm_step", I64),
         ("feedback", I64), ("ngroups", I64),
         ("g_j0", VP), ("g_j1", VP), ("g_pc", VP), ("g_off", VP), ("luts", VP),
-        ("Wx", VP), ("C0", VP), ("dl_on", VP), ("pm", VP),
+        ("W", I64), ("Wp", VP), ("C0p", VP), ("dl_on", VP), ("pm", VP),
         ("a", F32), ("thr", F32), ("v_reset", F32), ("v_rest", F32), ("v_floor", F32),
         ("gain", ctypes.c_double), ("plain", I64), ("has_floor", I64),
         ("table", VP), ("ties", VP), ("table_size", I64), ("window", I64),
