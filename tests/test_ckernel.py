@@ -17,6 +17,8 @@ from snnctl.controllers.snn import BDMSNNController
 from snnctl.envs import BallOnPlateVectorEnv
 from snnctl.snn import BDMSNN, BDMSNNConfig, ckernel, make_rule
 
+from conftest import drive
+
 needs_cc = pytest.mark.skipif(shutil.which(os.environ.get("CC", "cc")) is None,
                               reason="no C compiler on this machine")
 
@@ -37,16 +39,11 @@ def _closed_loop(cfg_kw, plates, steps, compiled, seed=5):
     ctl = BDMSNNController(env.params, env.decision,
                            BDMSNNConfig(compiled=compiled, **cfg_kw), seed=seed)
     ctl.reset(plates)
-    obs, info = env.reset(seed=seed)
-    actions = []
-    for _ in range(steps):
-        a = ctl.predict(obs)
-        actions.append(a)
-        obs, _, term, _, info = env.step(a)
-        ctl.observe(info["axis_reward"], info, term)
+    obs, _ = env.reset(seed=seed)
+    _, actions = drive(ctl, env, obs, steps)
     state = {**{f"net.{k}": v for k, v in ctl.network.state_dict().items()},
              **{f"rule.{k}": v for k, v in ctl.rule.state_dict().items()}}
-    return np.stack(actions), state, ctl
+    return actions, state, ctl
 
 
 def _assert_same_run(a, b):

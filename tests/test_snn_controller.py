@@ -12,6 +12,8 @@ from snnctl.envs import decision as dp
 from snnctl.evaluation.metrics import time_to_target_s
 from snnctl.snn import BDMSNNConfig
 
+from conftest import drive
+
 
 def _ctl(batch=1, seed=0, **cfg):
     c = BDMSNNController(PlantParams(), DecisionParams(), BDMSNNConfig(**cfg), seed=seed)
@@ -65,27 +67,17 @@ def test_learning_comes_from_the_reward_and_reset_steps_teach_nothing():
     assert not np.array_equal(c.weights()["StrD1"], w0)
 
 
-def _drive(ctl, env, obs, n):
-    acts = []
-    for _ in range(n):
-        a = ctl.predict(obs)
-        acts.append(a)
-        obs, _, term, trunc, info = env.step(a)
-        ctl.observe(info["axis_reward"], info, term)
-    return obs, np.array(acts)
-
-
 def test_save_load_mid_run_continues_bit_for_bit(tmp_path):
     env = BallOnPlateVectorEnv(num_envs=3, init_pos_min_m=0.05)
     c = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=7)
     c.reset(3)
     obs, _ = env.reset(seed=3)
-    obs, _ = _drive(c, env, obs, 40)
+    obs, _ = drive(c, env, obs, 40)
     path = c.save(tmp_path / "ckpt.pt")
     env_copy = copy.deepcopy(env)
-    _, acts_a = _drive(c, env, obs, 40)
+    _, acts_a = drive(c, env, obs, 40)
     restored = BDMSNNController.load(path)
-    _, acts_b = _drive(restored, env_copy, obs, 40)
+    _, acts_b = drive(restored, env_copy, obs, 40)
     assert np.array_equal(acts_a, acts_b)
     for k in ("StrD1", "StrD2"):
         assert np.array_equal(c.weights()[k], restored.weights()[k])
@@ -99,7 +91,7 @@ def test_same_seed_same_run():
         c = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=1)
         c.reset(2)
         obs, _ = env.reset(seed=1)
-        runs.append(_drive(c, env, obs, 30)[1])
+        runs.append(drive(c, env, obs, 30)[1])
     assert np.array_equal(runs[0], runs[1])
 
 

@@ -687,12 +687,6 @@ class BDMSNN(nn.Module):
         return Decision(action=action, steps=steps, silent=silent, state=st, spikes=spikes,
                         columns=k.expand_t, post=post)
 
-    def kernel_post_columns(self) -> Optional[np.ndarray]:
-        """(k,) the kernel columns of :attr:`Decision.post` (the post-synaptic neurons of the
-        input state's plastic synapses), or None when the kernel does not run."""
-        k = self._kernel()
-        return None if k is None else k.post_cols
-
     def _post_events(self, k: _Kernel, R: np.ndarray,
                      phases: List[Tuple[int, Optional[np.ndarray]]], n_run: int) -> np.ndarray:
         """(3, n) (step, network, synapse) of the spikes the learning rule reads, searched
