@@ -142,3 +142,100 @@ def test_without_a_working_compiler_the_numpy_kernel_runs_and_says_why(tmp_path,
     assert why in proc.stdout
     assert "compiled kernel unavailable, using NumPy" in proc.stderr
     assert not list((tmp_path / "cache").glob("*.so"))
+
+
+def _net_rule(B, compiled=True, **cfg_kw):
+    net = BDMSNN(BDMSNNConfig(**dict(dict(compiled=compiled), **cfg_kw)), 9, 2, batch=B,
+                 seeds=range(B))
+    return net, make_rule(net)
+
+
+def _steps(net, rule, states, rewards):
+    acts = []
+    for st, r in zip(states, rewards):
+        acts.append(net(st).action.clone())
+        rule.reward(r)
+    return torch.stack(acts)
+
+
+@needs_cc
+def test_moved_storage_is_followed_not_written_through_stale_addresses():
+    """share_memory_() moves every buffer's storage but keeps the tensor objects: the cached
+    addresses must be refreshed (a stale one would write freed memory)."""
+    g = torch.Generator().manual_seed(3)
+    states = [torch.randint(0, 9, (4,), generator=g) for _ in range(30)]
+    rewards = [torch.randn(4, generator=g) for _ in range(30)]
+    runs = []
+    for compiled in (True, False):
+        net, rule = _net_rule(4, compiled)
+        a = _steps(net, rule, states[:10], rewards[:10])
+        net.share_memory()
+        rule.share_memory()
+        b = _steps(net, rule, states[10:], rewards[10:])
+        runs.append((torch.cat([a, b]), net.plastic["DLPFC_StrD1"].weight.clone(),
+                     rule.elig.clone(), rule.baseline.clone()))
+    for x, y in zip(*runs):
+        assert torch.equal(x, y)
+
+
+@needs_cc
+def test_a_network_resized_without_its_rule_is_an_error_not_a_crash():
+    net, rule = _net_rule(2)
+    net(torch.zeros(2, dtype=torch.int64))
+    net.resize(3)
+    with pytest.raises(ValueError, match=r"rule.resize\(3\)"):
+        net(torch.zeros(3, dtype=torch.int64))
+
+
+@needs_cc
+def test_a_mask_of_the_wrong_shape_is_rejected_by_every_baseline():
+    for baseline in ("td", "state", "none"):
+        net, rule = _net_rule(2, baseline=baseline)
+        net(torch.zeros(2, dtype=torch.int64))
+        with pytest.raises((ValueError, RuntimeError), match="shape|size"):
+            rule.reward(np.ones(2), np.ones((3, 2), dtype=bool))
+
+
+@needs_cc
+def test_negative_noise_positions_wrap_as_in_the_reference():
+    """(Only a corrupted checkpoint or a direct write holds one.)"""
+    g = torch.Generator().manual_seed(4)
+    states = [torch.randint(0, 9, (3,), generator=g) for _ in range(5)]
+    rewards = [torch.randn(3, generator=g) for _ in range(5)]
+    runs = []
+    for kw in (dict(compiled=True), dict(compiled=False), dict(fast_path=False)):
+        net, rule = _net_rule(3, **kw)
+        net.noise_pos.copy_(torch.tensor([-3_000_000, -1, -41]))
+        runs.append((_steps(net, rule, states, rewards), net.noise_pos.clone(),
+                     net.plastic["DLPFC_StrD1"].weight.clone()))
+    for x, y in zip(*runs[:2]):
+        assert torch.equal(x, y)
+    (acts, pos, w), (ref_acts, ref_pos, ref_w) = runs[0], runs[2]
+    assert torch.equal(acts, ref_acts) and torch.equal(pos, ref_pos)
+    assert torch.allclose(w, ref_w, rtol=0, atol=1e-5)
+
+
+@needs_cc
+def test_a_corrupted_last_state_is_reported():
+    net, rule = _net_rule(2)
+    net(torch.zeros(2, dtype=torch.int64))
+    rule.reward(np.ones(2))                   # pending until the next decision
+    rule.last_state.fill_(99)
+    with pytest.raises(ValueError, match=r"last_state holds values outside \[0, 9\)"):
+        net(torch.zeros(2, dtype=torch.int64))
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_float_states_settle_the_pending_reward_as_integer_states_do(compiled):
+    if compiled and ckernel.library() is None:
+        pytest.skip("no compiled kernel")
+    results = []
+    for as_float in (False, True):
+        net, rule = _net_rule(2, compiled)
+        for st in ([1, 7], [2, 6], [3, 5]):
+            t = torch.tensor(st, dtype=torch.float64 if as_float else torch.int64)
+            net(t)
+            rule.reward(np.array([1.0, -1.0]))
+        results.append((rule.baseline.clone(), net.plastic["DLPFC_StrD1"].weight.clone()))
+    assert torch.equal(results[0][0], results[1][0]) and results[0][0].abs().sum() > 0
+    assert torch.equal(results[0][1], results[1][1])

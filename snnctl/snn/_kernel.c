@@ -25,6 +25,10 @@
 #define MAX_ACTIONS 8
 #define MAX_PROJ 4
 
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
+#error "the spike bit-packing assumes a little-endian machine (the NumPy kernel runs instead)"
+#endif
+
 /* Four floats: GCC/Clang vector extension (SSE / NEON), IEEE float adds lane by lane. */
 typedef float v4f __attribute__((vector_size(16)));
 
@@ -70,7 +74,8 @@ typedef struct {
     float p_sign[MAX_PROJ], p_wmin[MAX_PROJ], p_wmax[MAX_PROJ];
 } RuleSpec;
 
-static int64_t wrap(int64_t i, int64_t n) { return i % n; }
+/* i modulo n in [0, n) for any sign of i (C's % keeps the sign of i). */
+static int64_t wrap(int64_t i, int64_t n) { return ((i % n) + n) % n; }
 
 /* One network's decision (the body of bdm_decide). W is the padded column count (a constant
  * at each call site, so that the compiler unrolls and vectorises the column loops); columns
@@ -99,7 +104,7 @@ static inline int64_t run_network(const Spec *k, const int64_t W, int64_t b, int
     const int64_t pb = pos[b];
     /* this decision's noise window: one contiguous run of the table unless it wraps */
     const float *noise = NULL;
-    if (use_noise && pb + T * na <= k->table_size)
+    if (use_noise && pb >= 0 && pb + T * na <= k->table_size)
         noise = k->table + pb;
     const float thr = k->thr, v_reset = k->v_reset;
     const float floor_ = k->has_floor ? k->v_floor : -INFINITY;   /* -inf: no floor */
@@ -319,10 +324,12 @@ static void release_row(const RuleSpec *r, int64_t b, float release)
 
 /* One row's pending reward settled: the TD error of the critic V, the critic update, the
  * release. next_state < 0: terminal (V(s') = 0). */
-static void settle_row(const RuleSpec *r, int64_t b, int64_t next_state)
+static int64_t settle_row(const RuleSpec *r, int64_t b, int64_t next_state)
 {
     float *Vb = r->V + b * r->ns;
     const int64_t ls = r->last_state[b];
+    if (ls < 0 || ls >= r->ns)
+        return 1;                      /* a corrupted last_state: left to the caller */
     const float vs = Vb[ls];
     float td = r->pending[b] * r->one_minus_g;
     if (next_state >= 0) {
@@ -333,30 +340,36 @@ static void settle_row(const RuleSpec *r, int64_t b, int64_t next_state)
     Vb[ls] = vs + td * r->rate;
     r->has_pending[b] = 0;
     release_row(r, b, td);
+    return 0;
 }
 
 /* The pending rewards of every row settled, the state of this decision being their s'
  * (the rule's forward pre-hook). */
-void rule_settle_pending(const RuleSpec *r, int64_t b0, int64_t b1, const int64_t *next_state)
+int64_t rule_settle_pending(const RuleSpec *r, int64_t b0, int64_t b1,
+                            const int64_t *next_state)
 {
+    int64_t bad = 0;
     for (int64_t b = b0; b < b1; b++)
         if (r->has_pending[b])
-            settle_row(r, b, next_state[b] < 0 ? 0 : next_state[b]);
+            bad += settle_row(r, b, next_state[b] < 0 ? 0 : next_state[b]);
+    return bad;
 }
 
 /* A reward for the last decision (baseline "td"): kept until s' is known, settled at once
  * with V(s') = 0 where the episode terminated. mask/terminal may be NULL (all / none). */
-void rule_reward_td(const RuleSpec *r, int64_t b0, int64_t b1, const float *reward,
-                    const uint8_t *mask, const uint8_t *terminal)
+int64_t rule_reward_td(const RuleSpec *r, int64_t b0, int64_t b1, const float *reward,
+                       const uint8_t *mask, const uint8_t *terminal)
 {
+    int64_t bad = 0;
     for (int64_t b = b0; b < b1; b++) {
         if (r->has_decision[b] && (mask == NULL || mask[b])) {
             r->pending[b] = reward[b];
             r->has_pending[b] = 1;
         }
         if (terminal != NULL && terminal[b] && r->has_pending[b])
-            settle_row(r, b, -1);
+            bad += settle_row(r, b, -1);
     }
+    return bad;
 }
 
 /* Releases without a critic (baselines "state" and "none"): rows where active[b]. */

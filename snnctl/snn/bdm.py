@@ -560,7 +560,8 @@ class BDMSNN(nn.Module):
         ``sigma``: table value * std (float32, as the reference)."""
         na = self.na
         start = pos + t0 * na
-        if int(start.max()) + n * na <= NOISE_TABLE_SIZE:   # each window one contiguous row
+        if int(start.min()) >= 0 and int(start.max()) + n * na <= NOISE_TABLE_SIZE:
+            # each window one contiguous row of the table
             vals = np.lib.stride_tricks.sliding_window_view(k.table, n * na)[start]
         else:
             vals = np.take(k.table, start[:, None] + np.arange(n * na), mode="wrap")
@@ -638,9 +639,15 @@ class BDMSNN(nn.Module):
                 dtype=np.int64))
         if st.shape != (B,):
             raise ValueError(f"state must have shape ({B},); got {tuple(st.shape)}")
-        visits = bufs["visits"]
+        visits, pos = bufs["visits"], bufs["noise_pos"]
         if (visits.data_ptr(), visits._version, visits.shape) != self._vis.key:
             self._check_visits()
+            if visits.shape != (B, self.ns) or not visits.is_contiguous():
+                raise ValueError(f"visits must be a contiguous ({B}, {self.ns}) tensor; got "
+                                 f"{tuple(visits.shape)}")
+        if pos.shape != (B,) or pos.dtype != torch.int64 or not pos.is_contiguous():
+            raise ValueError(f"noise_pos must be a contiguous ({B},) int64 tensor; got "
+                             f"{pos.dtype} {tuple(pos.shape)}")
         explore = self.explore and c.explore_std > 0
         if explore and not self._vis.integral:
             return None
@@ -662,7 +669,7 @@ class BDMSNN(nn.Module):
         spec = k.cspec
         lib = ckernel.library()
         args = (st.data_ptr(), visits.data_ptr(), lut_p, lut_n, spec.weights(self),
-                bufs["noise_pos"].data_ptr(), raster.data_ptr(), spec.first_ptr(B),
+                pos.data_ptr(), raster.data_ptr(), spec.first_ptr(B),
                 action.data_ptr(), steps.data_ptr(), silent.data_ptr())
         ref = spec.ref
         if B < ckernel.THREAD_MIN_BATCH:
@@ -1574,10 +1581,16 @@ class _CSpec:
             self._projs = [net.plastic[n] for n in self.names]
         ws = [p._buffers["weight"] for p in self._projs]
         seen = self._w_seen
-        if len(ws) != len(seen) or any(a is not b for a, b in zip(ws, seen)):
+        # identity and address: a tensor replaced, or its storage moved (share_memory_, set_)
+        if (len(ws) != len(seen) or any(a is not b for a, b in zip(ws, seen))
+                or any(w.data_ptr() != self._wp[p] for p, w in enumerate(ws))):
+            B = net._buffers["seeds"].shape[0]
             for name, w in zip(self.names, ws):
-                if not (w.is_contiguous() and w.dtype == torch.float32):
-                    raise ValueError(f"plastic weight {name} must be contiguous float32")
+                if not (w.is_contiguous() and w.dtype == torch.float32 and w.dim() == 2
+                        and w.shape[0] == B):
+                    raise ValueError(f"plastic weight {name} must be a contiguous float32 "
+                                     f"({B}, n_synapses) tensor; got {w.dtype} "
+                                     f"{tuple(w.shape)}")
             for p, w in enumerate(ws):
                 self._wp[p] = w.data_ptr()
             self._w_seen = ws                      # held: no address in _wp is reused

@@ -3,9 +3,12 @@
 What it computes is defined by the NumPy implementation (the reduced network of
 :class:`snnctl.snn.bdm._Kernel`, the CPU bookkeeping of :class:`snnctl.snn.rstdp.SnnctlRSTDP`):
 the C code performs the same floating-point operations in the same order and precision, so a
-run gives the same numbers bit for bit with or without it (``tests/test_ckernel.py`` checks
-it); it only removes the per-operation overhead of NumPy (about 1 us per operation on the
-tiny arrays of a small batch).
+run gives the same decisions, weights and rule state bit for bit with or without it
+(``tests/test_ckernel.py`` checks it); it only removes the per-operation overhead of NumPy
+(about 1 us per operation on the tiny arrays of a small batch). Two things differ, both
+documented in :mod:`snnctl.snn.bdm`: each network is run only until its own decision is over
+(its raster entries after ``steps`` are 0, where the NumPy kernel simulates the batch's
+steps), and the rule's spikes (``Decision.post``) are a dense view at every batch size.
 
 The library is compiled once per source version into ``SNNCTL_KERNEL_DIR`` (default
 ``$XDG_CACHE_HOME/snnctl`` or ``~/.cache/snnctl``) with ``$CC`` (default ``cc``), written
@@ -135,9 +138,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     lib.rule_accumulate.argtypes = [ctypes.POINTER(AccSpec), I64, I64, VP, VP, VP, VP, I64,
                                     I64, I64]
     rule = ctypes.POINTER(RuleSpec)
-    lib.rule_settle_pending.restype = None
+    lib.rule_settle_pending.restype = I64
     lib.rule_settle_pending.argtypes = [rule, I64, I64, VP]
-    lib.rule_reward_td.restype = None
+    lib.rule_reward_td.restype = I64
     lib.rule_reward_td.argtypes = [rule, I64, I64, VP, VP, VP]
     lib.rule_release.restype = None
     lib.rule_release.argtypes = [rule, I64, I64, VP, VP]
@@ -195,8 +198,11 @@ def run_ranges(fn: Callable[[int, int], object], batch: int) -> List[object]:
     n = min(torch.get_num_threads(), _CPUS)
     if n <= 1:
         return [fn(0, batch)]
-    if _POOL is None or _POOL._max_workers < n:
-        _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="snnctl-kernel")
+    with _LOCK:
+        if _POOL is None or _POOL._max_workers < n:
+            if _POOL is not None:
+                _POOL.shutdown(wait=False)
+            _POOL = ThreadPoolExecutor(max_workers=n, thread_name_prefix="snnctl-kernel")
     bounds = [batch * i // n for i in range(n + 1)]
     futures = [_POOL.submit(fn, bounds[i], bounds[i + 1]) for i in range(n)]
     return [f.result() for f in futures]

@@ -98,6 +98,16 @@ def _stage_in(dest: np.ndarray, x, what: str) -> None:
     np.copyto(dest, a, casting="unsafe")
 
 
+def _check_last_state(bad: int, rule: "RSTDPRule") -> None:
+    """Raise if the compiled kernel skipped rows whose ``last_state`` is out of range (a
+    corrupted checkpoint or a direct write; NumPy would raise IndexError)."""
+    if bad:
+        ls = rule.last_state
+        raise ValueError(f"last_state holds values outside [0, {rule.baseline.shape[1]}) in "
+                         f"{bad} rows (min {int(ls.min())}, max {int(ls.max())}); those rows "
+                         f"were not settled")
+
+
 def _dopamine_decay(c: BDMSNNConfig) -> float:
     """Per-decision dopamine decay exp(-1/tau_d) (0 when tau_d = 0: no carry-over)."""
     return math.exp(-1.0 / c.tau_dopamine_decisions) if c.tau_dopamine_decisions > 0 else 0.0
@@ -205,21 +215,22 @@ class RSTDPRule(nn.Module):
             B = self._buffers["has_pending"].shape[0]
             state = inputs[0]
             lib = self._lib()
-            if (lib is not None and isinstance(state, torch.Tensor) and state.shape == (B,)
+            if not (isinstance(state, torch.Tensor) and state.shape == (B,)
                     and state.dtype == torch.int64 and state.device.type == "cpu"
                     and state.is_contiguous()):
-                lib.rule_settle_pending(self._rule_spec(), 0, B, state.data_ptr())
-                return
-            state = state.numpy() if isinstance(state, torch.Tensor) else np.asarray(state)
-            if state.shape != (B,) or state.dtype.kind not in "iu":
-                return                        # the forward raises the error
-            state = np.ascontiguousarray(state, dtype=np.int64)
+                # as the forward reads it (it raises on a wrong shape)
+                state = (state.detach().cpu().numpy() if isinstance(state, torch.Tensor)
+                         else np.asarray(state))
+                if state.shape != (B,):
+                    return
+                state = torch.from_numpy(np.ascontiguousarray(state, dtype=np.int64))
             if lib is not None:
-                lib.rule_settle_pending(self._rule_spec(), 0, B, ckernel.ptr(state))
+                bad = lib.rule_settle_pending(self._rule_spec(), 0, B, state.data_ptr())
+                _check_last_state(bad, self)
                 return
             hp = self.has_pending.numpy()
             if hp.any():
-                self._settle_np(hp.copy(), state)
+                self._settle_np(hp.copy(), state.numpy())
             return
         if bool(self.has_pending.any()):
             # The state of this decision is the s' of the pending reward's decision.
@@ -481,7 +492,12 @@ class SnnctlRSTDP(RSTDPRule):
         net = self.network
         k = net._kernel_obj
         bufs = self._buffers
-        key = (id(k), id(active), tuple(map(id, bufs.values())))
+        B = out.state.shape[0]
+        if bufs["elig"].shape[0] != B:
+            raise ValueError(f"the decision has {B} networks, the rule {bufs['elig'].shape[0]}:"
+                             f" call rule.resize({B}) after network.resize")
+        key = (id(k), id(active), tuple(map(id, bufs.values())),
+               tuple(t.data_ptr() for t in bufs.values()))
         cache = self.__dict__.get("_acc_cache")
         if cache is None or cache[0] != key:
             c = self.config
@@ -497,10 +513,10 @@ class SnnctlRSTDP(RSTDPRule):
                                    bufs["last_action"].data_ptr(),
                                    bufs["has_decision"].data_ptr())
             # (the arrays and tensors it points to are held with it)
-            cache = (key, ctypes.byref(spec), (spec, G, carry, act, cols, list(bufs.values())))
+            cache = (key, ctypes.byref(spec),
+                     (spec, G, carry, act, cols, k, list(bufs.values())))
             self.__dict__["_acc_cache"] = cache
         ref = cache[1]
-        B = out.state.shape[0]
         args = (out.state.data_ptr(), out.steps.data_ptr(), out.action.data_ptr(),
                 spikes.data_ptr(), spikes.shape[0], spikes.stride(0), spikes.stride(1))
         if B < ckernel.THREAD_MIN_BATCH:
@@ -577,11 +593,19 @@ class SnnctlRSTDP(RSTDPRule):
             projs = [self.network.plastic[n] for n in self.names]
             self.__dict__["_projs"] = projs
         bufs = self._buffers
-        key = (tuple(map(id, bufs.values())), [id(p._buffers["weight"]) for p in projs])
+        ws = [p._buffers["weight"] for p in projs]
+        # identity and address: a tensor replaced, or its storage moved (share_memory_, set_)
+        key = (tuple(map(id, bufs.values())), tuple(t.data_ptr() for t in bufs.values()),
+               [id(w) for w in ws], [w.data_ptr() for w in ws])
         cache = self.__dict__.get("_rule_spec_cache")
         if cache is not None and cache[0] == key:
             return cache[1]
         c, net = self.config, self.network
+        B = bufs["elig"].shape[0]
+        for n, w in zip(self.names, ws):
+            if w.shape[0] != B:
+                raise ValueError(f"the network has {w.shape[0]} rows of {n} weights, the rule "
+                                 f"{B}: call rule.resize({w.shape[0]}) after network.resize")
         r = ckernel.RuleSpec()
         r.ns, r.S, r.nproj = bufs["baseline"].shape[1], bufs["elig"].shape[1], len(projs)
         for field, name in (("V", "baseline"), ("pending", "pending_reward"),
@@ -630,7 +654,8 @@ class SnnctlRSTDP(RSTDPRule):
             if terminal is not None:
                 _stage_in(arrs[2], terminal, "terminal")
                 tp = ptrs[2]
-            lib.rule_reward_td(self._rule_spec(), 0, B, ptrs[0], mp, tp)
+            bad = lib.rule_reward_td(self._rule_spec(), 0, B, ptrs[0], mp, tp)
+            _check_last_state(bad, self)
             return
         r = _flat_array(r, np.float32, B, "reward")
         m = None if mask is None else _flat_array(mask, np.bool_, B, "mask")
@@ -694,6 +719,10 @@ class SnnctlRSTDP(RSTDPRule):
         if self._fast():
             rel = np.ascontiguousarray(release.numpy(), dtype=np.float32)
             act = np.ascontiguousarray(active.numpy(), dtype=np.bool_)
+            B = self._buffers["dopamine"].shape[0]
+            if rel.shape != (B,) or act.shape != (B,):
+                raise ValueError(f"release and rows must have shape ({B},); got "
+                                 f"{rel.shape} and {act.shape} (a mask of shape ({B},)?)")
             lib = self._lib()
             if lib is not None:
                 lib.rule_release(self._rule_spec(), 0, act.shape[0], ckernel.ptr(act),
