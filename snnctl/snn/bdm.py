@@ -1565,6 +1565,7 @@ class _CSpec:
         self._wp = (ctypes.c_void_p * len(self.names))()
         self._projs: Optional[List[PlasticProjection]] = None
         self._w_seen: List[torch.Tensor] = []
+        self._w_ptrs: List[int] = []
         self._first = np.zeros(0, dtype=np.int64)
         self._first_ptr = 0
 
@@ -1580,10 +1581,10 @@ class _CSpec:
         if self._projs is None:
             self._projs = [net.plastic[n] for n in self.names]
         ws = [p._buffers["weight"] for p in self._projs]
-        seen = self._w_seen
-        # identity and address: a tensor replaced, or its storage moved (share_memory_, set_)
-        if (len(ws) != len(seen) or any(a is not b for a, b in zip(ws, seen))
-                or any(w.data_ptr() != self._wp[p] for p, w in enumerate(ws))):
+        ptrs = list(map(torch.Tensor.data_ptr, ws))
+        # by address: the tensors are held (a replaced one cannot reuse an address) and a
+        # moved storage (share_memory_, set_) changes it
+        if ptrs != self._w_ptrs:
             B = net._buffers["seeds"].shape[0]
             for name, w in zip(self.names, ws):
                 if not (w.is_contiguous() and w.dtype == torch.float32 and w.dim() == 2
@@ -1593,5 +1594,5 @@ class _CSpec:
                                      f"{tuple(w.shape)}")
             for p, w in enumerate(ws):
                 self._wp[p] = w.data_ptr()
-            self._w_seen = ws                      # held: no address in _wp is reused
+            self._w_seen, self._w_ptrs = ws, ptrs
         return self._wp

@@ -227,6 +227,8 @@ class RSTDPRule(nn.Module):
             if lib is not None:
                 bad = lib.rule_settle_pending(self._rule_spec(), 0, B, state.data_ptr())
                 _check_last_state(bad, self)
+                # the buffers were checked for this decision: its post-hook reuses the key
+                self.__dict__["_decision_key"] = self.__dict__["_rule_spec_cache"][0]
                 return
             hp = self.has_pending.numpy()
             if hp.any():
@@ -496,8 +498,11 @@ class SnnctlRSTDP(RSTDPRule):
         if bufs["elig"].shape[0] != B:
             raise ValueError(f"the decision has {B} networks, the rule {bufs['elig'].shape[0]}:"
                              f" call rule.resize({B}) after network.resize")
-        key = (id(k), id(active), tuple(map(id, bufs.values())),
-               tuple(t.data_ptr() for t in bufs.values()))
+        rkey = self.__dict__.pop("_decision_key", None)   # set by this decision's pre-hook
+        if rkey is None:
+            self._rule_spec()
+            rkey = self.__dict__["_rule_spec_cache"][0]
+        key = (id(k), id(active), rkey)
         cache = self.__dict__.get("_acc_cache")
         if cache is None or cache[0] != key:
             c = self.config
@@ -595,8 +600,10 @@ class SnnctlRSTDP(RSTDPRule):
         bufs = self._buffers
         ws = [p._buffers["weight"] for p in projs]
         # identity and address: a tensor replaced, or its storage moved (share_memory_, set_)
-        key = (tuple(map(id, bufs.values())), tuple(t.data_ptr() for t in bufs.values()),
-               [id(w) for w in ws], [w.data_ptr() for w in ws])
+        # Keyed by address: the cache holds every tensor it points into, so a replaced tensor
+        # cannot reuse an address, and a moved storage (share_memory_, set_) changes it.
+        key = (tuple(map(torch.Tensor.data_ptr, bufs.values())),
+               tuple(map(torch.Tensor.data_ptr, ws)))
         cache = self.__dict__.get("_rule_spec_cache")
         if cache is not None and cache[0] == key:
             return cache[1]
