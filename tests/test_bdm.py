@@ -6,6 +6,8 @@ import torch
 from snnctl.snn import BDMSNN, BDMSNNConfig, make_rule
 from snnctl.snn.bdm import population_sizes
 
+from conftest import assert_same_learning_state
+
 
 def test_sizes_follow_states_and_actions():
     assert sum(population_sizes(9, 2).values()) == 55
@@ -176,11 +178,7 @@ def test_fast_path_equals_reference_path(cfg_kw, B, n):
         valid = (torch.arange(f.raster.shape[0])[:, None] < f.steps[None, :])[..., None]
         assert torch.equal(f.raster * valid, r.raster * valid)     # every step a network ran
     tol = 1e-12 if fnet.dtype == torch.float64 else 1e-5           # summation order only
-    for name in fnet.plastic:
-        assert torch.allclose(fnet.plastic[name].weight, rnet.plastic[name].weight,
-                              rtol=0, atol=tol)
-    assert torch.allclose(frule.elig, rrule.elig, rtol=0, atol=tol)
-    assert torch.equal(fnet.visits, rnet.visits) and torch.equal(fnet.noise_pos, rnet.noise_pos)
+    assert_same_learning_state((fnet, frule), (rnet, rrule), tol)
 
 
 @pytest.mark.parametrize("compiled", [False, True])

@@ -17,6 +17,8 @@ from snnctl.snn.bdm import (FAST_COMPACT_MIN_BATCH, FAST_TAIL_BATCH, NOISE_TABLE
                             _exact_sums)
 from snnctl.snn.lif import LIFState, NumpyLIF, lif_step_, lif_step_split_
 
+from conftest import assert_same_learning_state
+
 
 def _randomise(net, rule, g, integral_visits=True):
     """Random plastic weights within their bounds, random visit counts, random eligibility."""
@@ -74,12 +76,7 @@ def _check(runs, expect_kernel=True):
             assert fpost.is_sparse == (not compiled
                                        and f.steps.shape[0] >= FAST_COMPACT_MIN_BATCH)
             assert torch.equal(got & valid, want & valid)
-    tol = 1e-5
-    for name in fnet.plastic:
-        assert torch.allclose(fnet.plastic[name].weight, rnet.plastic[name].weight,
-                              rtol=0, atol=tol)
-    assert torch.allclose(frule.elig, rrule.elig, rtol=0, atol=tol)
-    assert torch.equal(fnet.visits, rnet.visits) and torch.equal(fnet.noise_pos, rnet.noise_pos)
+    assert_same_learning_state((fnet, frule), (rnet, rrule), tol=1e-5)
 
 
 @pytest.mark.parametrize("compiled", [False, True])

@@ -88,7 +88,7 @@ class BDMSNNController:
         if o.shape[0] != self.n_plates:
             raise ValueError(f"got {o.shape[0]} observations for {self.n_plates} plates; "
                              f"call reset(batch={o.shape[0]}) first")
-        state = dp.discretise(o[:, :2] - self.target, o[:, 2:], self.decision)
+        state = self.states(o)
         out = self.network(torch.from_numpy(state.reshape(-1)))
         self._last = out
         action = out.action.numpy().reshape(-1, AXES)

@@ -188,9 +188,8 @@ def discretise(error_m: np.ndarray, vel_m_s: np.ndarray, params: DecisionParams)
     target it is the sign of v (v >= 0: moving +). Computed as a table lookup by (region,
     velocity bin), two ``searchsorted`` calls."""
     t = _tables(params)
-    reg = t.e_thr.searchsorted(np.asarray(error_m, dtype=np.float64))
     vbin = t.v_thr.searchsorted(np.asarray(vel_m_s, dtype=np.float64))
-    return t.state[reg * V_BINS + vbin]
+    return t.state[region(error_m, params) * V_BINS + vbin]
 
 
 def state_region(state: np.ndarray, params: DecisionParams) -> np.ndarray:

@@ -82,7 +82,7 @@ static int64_t wrap(int64_t i, int64_t n) { return ((i % n) + n) % n; }
  * Mx..W-1 have no weights, no current and never fire. Returns the steps run. */
 static inline int64_t run_network(const Spec *k, const int64_t W, int64_t b, int64_t st,
                                   float sigma, int use_noise, float *const *weights,
-                                  int64_t *pos, uint8_t *Rb, int64_t *first, int64_t *action,
+                                  int64_t *pos, uint8_t *Rb, int64_t *action,
                                   uint8_t *silent)
 {
     const int64_t T = k->T, Mx = k->Mx, na = k->na;
@@ -202,7 +202,6 @@ static inline int64_t run_network(const Spec *k, const int64_t W, int64_t b, int
         }
     }
     memset(Rb + n * Mx, 0, (size_t)((T - n) * Mx));   /* steps not run */
-    first[b] = f;
     action[b] = best;
     silent[b] = f < 0;
     pos[b] = wrap(pb + k->window, k->table_size);
@@ -212,14 +211,13 @@ static inline int64_t run_network(const Spec *k, const int64_t W, int64_t b, int
 /* One decision of the networks b0 <= b < b1. Returns the largest step count of the range;
  * nothing is changed and it returns -1 if a visit count is outside the exploration table,
  * -2 if the network is too large, -3 if a state is out of range. */
-int64_t bdm_decide(const Spec *k, int64_t B, int64_t b0, int64_t b1, const int64_t *state,
+int64_t bdm_decide(const Spec *k, int64_t b0, int64_t b1, const int64_t *state,
                    float *visits, const float *sigma_lut, int64_t sigma_len,
-                   float *const *weights, int64_t *pos, uint8_t *R, int64_t *first,
-                   int64_t *action, int64_t *steps, uint8_t *silent)
+                   float *const *weights, int64_t *pos, uint8_t *R, int64_t *action,
+                   int64_t *steps, uint8_t *silent)
 {
     const int64_t T = k->T, Mx = k->Mx, ns = k->ns;
     int64_t n_run = 0;
-    (void)B;
     if (Mx > k->W || !(k->W == 20 || k->W == 24 || k->W == 32 || k->W == MAX_COLS)
         || k->na > MAX_ACTIONS
         || k->nproj > MAX_PROJ)
@@ -245,14 +243,14 @@ int64_t bdm_decide(const Spec *k, int64_t B, int64_t b0, int64_t b1, const int64
         const int noise = sigma_lut != NULL;
         int64_t n;
         switch (k->W) {       /* one unrolled copy per padded width */
-        case 20: n = run_network(k, 20, b, st, sigma, noise, weights, pos, Rb, first, action,
+        case 20: n = run_network(k, 20, b, st, sigma, noise, weights, pos, Rb, action,
                                  silent); break;
-        case 24: n = run_network(k, 24, b, st, sigma, noise, weights, pos, Rb, first, action,
+        case 24: n = run_network(k, 24, b, st, sigma, noise, weights, pos, Rb, action,
                                  silent); break;
-        case 32: n = run_network(k, 32, b, st, sigma, noise, weights, pos, Rb, first, action,
+        case 32: n = run_network(k, 32, b, st, sigma, noise, weights, pos, Rb, action,
                                  silent); break;
-        default: n = run_network(k, MAX_COLS, b, st, sigma, noise, weights, pos, Rb, first,
-                                 action, silent); break;
+        default: n = run_network(k, MAX_COLS, b, st, sigma, noise, weights, pos, Rb, action,
+                                 silent); break;
         }
         steps[b] = n;
         if (n > n_run)

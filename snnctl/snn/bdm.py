@@ -669,13 +669,13 @@ class BDMSNN(nn.Module):
         spec = k.cspec
         lib = ckernel.library()
         args = (st.data_ptr(), visits.data_ptr(), lut_p, lut_n, spec.weights(self),
-                pos.data_ptr(), raster.data_ptr(), spec.first_ptr(B),
-                action.data_ptr(), steps.data_ptr(), silent.data_ptr())
+                pos.data_ptr(), raster.data_ptr(), action.data_ptr(), steps.data_ptr(),
+                silent.data_ptr())
         ref = spec.ref
         if B < ckernel.THREAD_MIN_BATCH:
-            n_run = bad = lib.bdm_decide(ref, B, 0, B, *args)
+            n_run = bad = lib.bdm_decide(ref, 0, B, *args)
         else:
-            res = ckernel.run_ranges(lambda b0, b1: lib.bdm_decide(ref, B, b0, b1, *args), B)
+            res = ckernel.run_ranges(lambda b0, b1: lib.bdm_decide(ref, b0, b1, *args), B)
             n_run, bad = max(res), min(res)
         if bad < 0:
             if bad == -3:
@@ -1566,15 +1566,6 @@ class _CSpec:
         self._projs: Optional[List[PlasticProjection]] = None
         self._w_seen: List[torch.Tensor] = []
         self._w_ptrs: List[int] = []
-        self._first = np.zeros(0, dtype=np.int64)
-        self._first_ptr = 0
-
-    def first_ptr(self, batch: int) -> int:
-        """Address of a (batch,) int64 scratch array for the first PM spike steps."""
-        if self._first.shape[0] != batch:
-            self._first = np.zeros(batch, dtype=np.int64)
-            self._first_ptr = ckernel.ptr(self._first)
-        return self._first_ptr
 
     def weights(self, net: BDMSNN) -> ctypes.Array:
         """Pointers to the plastic weights (B, S) of ``net``, in projection order."""

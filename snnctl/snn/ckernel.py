@@ -132,8 +132,8 @@ def _build(src: bytes, cc: str, dest: Path) -> None:
 
 def _declare(lib: ctypes.CDLL) -> None:
     lib.bdm_decide.restype = I64
-    lib.bdm_decide.argtypes = [ctypes.POINTER(Spec), I64, I64, I64, VP, VP, VP, I64, VP, VP, VP,
-                               VP, VP, VP, VP]
+    lib.bdm_decide.argtypes = [ctypes.POINTER(Spec), I64, I64, VP, VP, VP, I64, VP, VP, VP, VP,
+                               VP, VP]
     lib.rule_accumulate.restype = None
     lib.rule_accumulate.argtypes = [ctypes.POINTER(AccSpec), I64, I64, VP, VP, VP, VP, I64,
                                     I64, I64]

@@ -78,24 +78,27 @@ def decay_kernel(T: int, decay: float, inclusive: bool, dtype: torch.dtype,
     return K
 
 
-def _flat_array(x, dtype, n: int, what: str) -> np.ndarray:
-    """``x`` (tensor or array-like) as a C-contiguous (n,) NumPy array of ``dtype`` (a view
-    when it already is one); a wrong size raises ``ValueError`` naming ``what``."""
+def _row_array(x, n: int, what: str) -> np.ndarray:
+    """``x`` (a CPU tensor or array-like) as an (n,) NumPy array (a view where it can be); a
+    wrong shape raises ``ValueError`` naming ``what``."""
     a = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
     if a.shape != (n,):
         raise ValueError(f"{what} must have shape ({n},); got {tuple(a.shape)}")
+    return a
+
+
+def _flat_array(x, dtype, n: int, what: str) -> np.ndarray:
+    """:func:`_row_array` as a C-contiguous array of ``dtype`` (converted as ``astype``)."""
+    a = _row_array(x, n, what)
     if a.dtype != dtype or not a.flags.c_contiguous:
         a = np.ascontiguousarray(a, dtype=dtype)
     return a
 
 
 def _stage_in(dest: np.ndarray, x, what: str) -> None:
-    """Copy ``x`` (tensor or array-like, the shape of ``dest``) into ``dest``, converting
-    as ``astype`` would; a wrong shape raises ``ValueError`` naming ``what``. Returns None."""
-    a = x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
-    if a.shape != dest.shape:
-        raise ValueError(f"{what} must have shape {dest.shape}; got {tuple(a.shape)}")
-    np.copyto(dest, a, casting="unsafe")
+    """Copy :func:`_row_array` of ``x`` into the (n,) array ``dest``, converting as
+    ``astype`` would."""
+    np.copyto(dest, _row_array(x, dest.shape[0], what), casting="unsafe")
 
 
 def _check_last_state(bad: int, rule: "RSTDPRule") -> None:
@@ -592,14 +595,14 @@ class SnnctlRSTDP(RSTDPRule):
 
     def _rule_spec(self):
         """ctypes reference to the compiled kernel's ``RuleSpec`` of the current buffers
-        (rebuilt when a buffer or weight tensor was replaced: resize, ``.to()``)."""
+        (rebuilt when the address of a buffer or weight changed: resize, ``.to()``,
+        ``share_memory_()``)."""
         projs = self.__dict__.get("_projs")
         if projs is None:
             projs = [self.network.plastic[n] for n in self.names]
             self.__dict__["_projs"] = projs
         bufs = self._buffers
         ws = [p._buffers["weight"] for p in projs]
-        # identity and address: a tensor replaced, or its storage moved (share_memory_, set_)
         # Keyed by address: the cache holds every tensor it points into, so a replaced tensor
         # cannot reuse an address, and a moved storage (share_memory_, set_) changes it.
         key = (tuple(map(torch.Tensor.data_ptr, bufs.values())),
@@ -626,8 +629,7 @@ class SnnctlRSTDP(RSTDPRule):
         r.one_minus_g, r.g = 1.0 - c.td_discount, c.td_discount
         r.rate, r.lr = c.baseline_rate, c.learning_rate
         r.decay = _dopamine_decay(c)
-        for i, (n, p) in enumerate(zip(self.names, projs)):
-            w = p._buffers["weight"]
+        for i, (n, p, w) in enumerate(zip(self.names, projs, ws)):
             if not (w.is_contiguous() and w.dtype == torch.float32):
                 raise ValueError(f"plastic weight {n} must be contiguous float32")
             r.weights[i], r.p_S[i], r.p_off[i] = w.data_ptr(), p.n_synapses, self._offsets[n]
@@ -635,8 +637,7 @@ class SnnctlRSTDP(RSTDPRule):
             r.p_wmin[i], r.p_wmax[i] = p.w_min, p.w_max
         ref = ctypes.byref(r)
         # The tensors are held with the spec, so that no address in it can be reused.
-        self.__dict__["_rule_spec_cache"] = (key, ref, r, list(bufs.values()),
-                                             [p._buffers["weight"] for p in projs])
+        self.__dict__["_rule_spec_cache"] = (key, ref, r, list(bufs.values()), ws)
         return ref
 
     def _reward_td_fast(self, r, mask, terminal) -> None:
@@ -724,12 +725,9 @@ class SnnctlRSTDP(RSTDPRule):
     def _release(self, release: torch.Tensor, active: torch.Tensor) -> None:
         """Dopamine d <- d*exp(-1/tau_d) + release on ``active`` rows; dw = eta*sign*d*c."""
         if self._fast():
-            rel = np.ascontiguousarray(release.numpy(), dtype=np.float32)
-            act = np.ascontiguousarray(active.numpy(), dtype=np.bool_)
             B = self._buffers["dopamine"].shape[0]
-            if rel.shape != (B,) or act.shape != (B,):
-                raise ValueError(f"release and rows must have shape ({B},); got "
-                                 f"{rel.shape} and {act.shape} (a mask of shape ({B},)?)")
+            rel = _flat_array(release, np.float32, B, "release")
+            act = _flat_array(active, np.bool_, B, "the rows that learn (reward mask)")
             lib = self._lib()
             if lib is not None:
                 lib.rule_release(self._rule_spec(), 0, act.shape[0], ckernel.ptr(act),
