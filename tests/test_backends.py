@@ -21,7 +21,8 @@ FAST = [b for b in registered() if b not in ("auto", "reference")]
 """Every registered backend but the reference (the one they are all tested against)."""
 SIZES = [(9, 2), (10, 2), (20, 3), (63, 7)]
 RULES = [{}, {"rule": "braincog"}, {"readout": "count"}, {"baseline": "state"},
-         {"baseline": "none", "explore_std": 0.0}, {"v_rest": 0.2, "v_floor": -0.5}]
+         {"baseline": "none", "explore_std": 0.0}, {"v_rest": 0.2, "v_floor": -0.5},
+         {"feedback_steps": 3}]
 FLOAT_TOL = 1e-6
 """Traces, weights and critic: allclose (the backends are bit-identical today)."""
 
@@ -49,11 +50,14 @@ def _assert_same(ref, fast):
 
 def _decide_and_learn(pairs, ns, B, n, seed):
     g = np.random.default_rng(seed)
-    for _ in range(n):
+    for i in range(n):
         st = torch.as_tensor(g.integers(0, ns, B))
-        outs = [net(st, record=True) for net, _ in pairs]
+        # Every other decision unrecorded: a backend may then leave out the neurons that can
+        # no longer change what the decision reports (and must report the same).
+        record = i % 2 == 0
+        outs = [net(st, record=record) for net, _ in pairs]
         a, b = outs
-        for f in ("action", "steps", "silent", "pm_spikes", "raster"):
+        for f in ("action", "steps", "silent", "pm_spikes") + (("raster",) if record else ()):
             assert torch.equal(getattr(a, f), getattr(b, f)), f
         r = g.normal(size=B)
         mask, term = g.random(B) < 0.9, g.random(B) < 0.05

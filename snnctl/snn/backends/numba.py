@@ -10,8 +10,11 @@ decisions, visits, noise positions, traces, weights and critic equal the referen
 
 What makes it fast is what a decision does not touch: a neuron at rest with no input is
 skipped (it stays at rest), synaptic input is propagated from the neurons that spiked only
-(sparse rows of the connectivity), and the STDP is evaluated for the synapses of pre-synaptic
-neurons that have spiked in this decision only (the others' traces are zero). Kernels get
+(sparse rows of the connectivity), the STDP is evaluated for the synapses of pre-synaptic
+neurons that have spiked in this decision only (the others' traces are zero), and, unless the
+spikes are recorded, a neuron is left out once its spikes can no longer reach a reported
+neuron (PM, or a plastic synapse's post-synaptic neuron of the state) before the decision
+ends (``_Graph.reach``: on the last step only those neurons run). Kernels get
 NumPy views of the network's tensors on every call and keep nothing between calls but the
 network's structure (rebuilt whenever a fixed weight or the bias changes).
 """
@@ -30,7 +33,14 @@ from .. import plasticity as pl
 from ..bdm import INPUT_POPULATION, NOISE_POPULATION, READOUT_POPULATION, Decision, Traces
 from ..noise import noise_table
 from ..typed import buffers
-from .numba_kernels import _decide, _decide_parallel, _release, _settle_release, _stage
+from .numba_kernels import (
+    _decide,
+    _decide_parallel,
+    _release,
+    _settle_release,
+    _stage,
+    reach_steps,
+)
 
 if TYPE_CHECKING:
     from ..bdm import BDMSNN
@@ -85,6 +95,10 @@ class _Graph(NamedTuple):
     """Neurons updated on every step whatever their input: those with a bias current (every
     neuron when a neuron at rest without input could still change: v_rest != 0, a negative
     threshold or a positive floor)."""
+    reach: np.ndarray
+    """(ns, N) steps from a spike of each neuron to a spike the decision in each state
+    reports (:func:`~.numba_kernels.reach_steps`): a decision leaves out the neurons that can
+    no longer reach one before it ends."""
     ints: np.ndarray
     """Scalars: see ``_I_*``."""
     lif: np.ndarray
@@ -121,17 +135,25 @@ def _graph(net: BDMSNN) -> _Graph:
     skip = lif.v_rest == 0 and lif.threshold >= 0 and (not has_floor or lif.v_floor <= 0)
     always = (torch.nonzero(net.bias != 0).flatten().numpy() if skip
               else np.arange(N)).astype(np.int64)
+    active = np.zeros(N, dtype=np.bool_)
+    active[always] = True
+    in0, noise0 = net.slices[INPUT_POPULATION].start, net.slices[NOISE_POPULATION].start
+    pm0 = net.slices[READOUT_POPULATION].start
+    p_post = np.asarray(cols[1], dtype=np.int64)
+    f_post = post.numpy().astype(np.int64)
+    reach = _call(reach_steps, net.ns, na, in0, noise0, pm0, f_ptr, f_post, p_ptr, p_post,
+                  active)
     ints = np.array([net.ns, na, net.horizon, c.feedback_steps, c.readout == "count",
-                     net.slices[INPUT_POPULATION].start, net.slices[NOISE_POPULATION].start,
-                     net.slices[READOUT_POPULATION].start, has_floor, skip, len(posts),
+                     in0, noise0, pm0, has_floor, skip, len(posts),
                      net.noise_window], dtype=np.int64)
     return _Graph(
         bias=net.bias.to(torch.float64).numpy().copy(), f_ptr=f_ptr,
-        f_post=post.numpy().astype(np.int64), f_w=W[pre, post].to(torch.float64).numpy(),
-        p_ptr=p_ptr, p_post=np.asarray(cols[1], dtype=np.int64),
+        f_post=f_post, f_w=W[pre, post].to(torch.float64).numpy(),
+        p_ptr=p_ptr, p_post=p_post,
         p_sign=np.asarray(cols[2], dtype=np.float64),
         p_proj=np.asarray(cols[3], dtype=np.int64), p_k=np.asarray(cols[4], dtype=np.int64),
-        p_e=np.asarray(cols[5], dtype=np.int64), post_slot=post_slot, always=always, ints=ints,
+        p_e=np.asarray(cols[5], dtype=np.int64), post_slot=post_slot, always=always,
+        reach=reach, ints=ints,
         lif=np.array([lif.decay, lif.gain, lif.v_rest, lif.threshold, lif.v_reset,
                       lif.v_floor if has_floor else 0.0], dtype=np.float32))
 
@@ -209,7 +231,8 @@ class NumbaBackend:
             g = _graph(net)
             self._graph, self._key = g, key
             self._graph_args = (g.bias, g.f_ptr, g.f_post, g.f_w, g.p_ptr, g.p_post, g.p_sign,
-                                g.p_proj, g.p_k, g.p_e, g.post_slot, g.always, g.ints, g.lif)
+                                g.p_proj, g.p_k, g.p_e, g.post_slot, g.always, g.reach, g.ints,
+                                g.lif)
 
     def _weights(self) -> tuple[np.ndarray, ...]:
         return tuple([self._np(buffers(p)["weight"], torch.float32, name)

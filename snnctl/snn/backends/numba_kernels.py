@@ -39,21 +39,81 @@ _touch = jit.inline(_touch_py)
 
 
 @jit.njit
+def reach_steps(ns, na, in0, noise0, pm0, f_ptr, f_post, p_ptr, p_post, active):
+    """(ns, N) int64: for a decision in state s, the fewest steps from a spike of neuron j to a
+    spike that the decision reports (N + 1: none). A decision reports the PM neurons' spikes
+    and, through the eligibility, the spikes of the post-synaptic neurons of plastic synapses
+    whose pre-synaptic neuron can spike in state s: one reachable from the state's input
+    neuron, its noise neurons or an ``active`` neuron (one updated whatever its input)."""
+    N = f_ptr.shape[0] - 1
+    out = np.full((ns, N), N + 1, dtype=np.int64)
+    can = np.zeros(N, dtype=np.bool_)
+    stack = np.empty(N, dtype=np.int64)
+    for s in range(ns):
+        can[:] = False
+        n = 0
+        for j in range(N):
+            if active[j] or j == in0 + s or noise0 + s * na <= j < noise0 + (s + 1) * na:
+                can[j] = True
+                stack[n] = j
+                n += 1
+        while n > 0:                              # everything those can make spike
+            n -= 1
+            i = stack[n]
+            for e in range(f_ptr[i], f_ptr[i + 1]):
+                if not can[f_post[e]]:
+                    can[f_post[e]] = True
+                    stack[n] = f_post[e]
+                    n += 1
+            for e in range(p_ptr[i], p_ptr[i + 1]):
+                if not can[p_post[e]]:
+                    can[p_post[e]] = True
+                    stack[n] = p_post[e]
+                    n += 1
+        d = out[s]
+        for a in range(na):
+            d[pm0 + a] = 0
+        for i in range(N):
+            if can[i]:
+                for e in range(p_ptr[i], p_ptr[i + 1]):
+                    d[p_post[e]] = 0
+        changed = True
+        while changed:                            # d[i] = 1 + min of d over i's targets
+            changed = False
+            for i in range(N):
+                for e in range(f_ptr[i], f_ptr[i + 1]):
+                    if d[f_post[e]] + 1 < d[i]:
+                        d[i] = d[f_post[e]] + 1
+                        changed = True
+                for e in range(p_ptr[i], p_ptr[i + 1]):
+                    if d[p_post[e]] + 1 < d[i]:
+                        d[i] = d[p_post[e]] + 1
+                        changed = True
+    return out
+
+
+@jit.njit
 def _decide_range(b0, b1, st, visits, pos_b, table, g_bias, f_ptr, f_post, f_w, p_ptr,
-                  p_post, p_sign, p_proj, p_k, p_e, post_slot, always, ints, lif, ws,
+                  p_post, p_sign, p_proj, p_k, p_e, post_slot, always, reach, ints, lif, ws,
                   input_cur, explore, std, half, learn, elig, tp, carry, powers, record,
                   raster, action, steps, silent, pm_spikes):
     """Decisions of networks b0..b1-1 (see the module docstring and :mod:`..reference`).
 
     On each step only the *dirty* neurons are updated: those of ``always``, the input and
     noise neurons, those whose membrane is off rest and those that received a spike; any
-    other neuron is at rest with no input and stays so (its update would give 0 exactly)."""
+    other neuron is at rest with no input and stays so (its update would give 0 exactly).
+    Unless the spikes are recorded, a neuron is also left out (and put back to rest) once its
+    spikes can no longer reach a reported neuron before the decision ends: ``reach[s, j]``
+    steps (a spike reaches its targets one step later) is more than the steps left after this
+    one. What a decision reports (its action, steps, PM spikes, eligibility) is unchanged:
+    the neurons left out could not have changed it."""
     N = g_bias.shape[0]
     SIZE = table.shape[0]
     na, T, fb, count = ints[1], ints[2], ints[3], ints[4] != 0
     in0, noise0, pm0, has_floor = ints[5], ints[6], ints[7], ints[8] != 0
     n_post, window = ints[10], ints[11]
     decay, gain, v_rest, thr, v_reset, v_floor = lif[0], lif[1], lif[2], lif[3], lif[4], lif[5]
+    never = N + 1                             # more than any reach: nothing is left out
     g_pre, g_post, a_plus, a_minus, g_c = tp[0], tp[1], tp[2], tp[3], tp[4]
     S = elig.shape[1]
     zero32 = np.float32(0.0)
@@ -98,30 +158,39 @@ def _decide_range(b0, b1, st, visits, pos_b, table, g_bias, f_ptr, f_post, f_w, 
         n_run = T
         in_col = in0 + s
         noise_c0 = noise0 + s * na
+        rs = reach[s]
         for t in range(T):
             tick += 1
+            left = never if record else end - 1 - t     # steps left after this one
             n_d = 0
             for q in range(always.shape[0]):
                 j = always[q]
-                n_d = _touch(j, tick, mark, dirty, n_d)
+                if rs[j] <= left:
+                    n_d = _touch(j, tick, mark, dirty, n_d)
             for q in range(n_off):
                 j = off_rest[q]
-                n_d = _touch(j, tick, mark, dirty, n_d)
+                if rs[j] <= left:
+                    n_d = _touch(j, tick, mark, dirty, n_d)
+                else:
+                    v[j] = v_rest                       # left out from now on: at rest
             extra = na if explore else 0
             for q in range(-1, extra):
                 j = in_col if q < 0 else noise_c0 + q
-                n_d = _touch(j, tick, mark, dirty, n_d)
+                if rs[j] <= left:
+                    n_d = _touch(j, tick, mark, dirty, n_d)
             # synaptic input from the spikes of step t - 1 (exact float64 sums)
             for q in range(n_prev):
                 i = prev_list[q]
                 for e in range(f_ptr[i], f_ptr[i + 1]):
                     j = f_post[e]
-                    syn[j] += f_w[e]
-                    n_d = _touch(j, tick, mark, dirty, n_d)
+                    if rs[j] <= left:
+                        syn[j] += f_w[e]
+                        n_d = _touch(j, tick, mark, dirty, n_d)
                 for e in range(p_ptr[i], p_ptr[i + 1]):
                     j = p_post[e]
-                    syn[j] += p_sign[e] * np.float64(ws[p_proj[e]][b, p_k[e]])
-                    n_d = _touch(j, tick, mark, dirty, n_d)
+                    if rs[j] <= left:
+                        syn[j] += p_sign[e] * np.float64(ws[p_proj[e]][b, p_k[e]])
+                        n_d = _touch(j, tick, mark, dirty, n_d)
             if explore:
                 for a in range(na):
                     noise[a] = np.float64(table[(pos + t * na + a) % SIZE]) * sigma
@@ -283,21 +352,22 @@ def _check_rule(n, V, pend, has_pend, last, dop, elig, ws):
 
 @jit.njit
 def _decide(st, visits, pos_b, table, g_bias, f_ptr, f_post, f_w, p_ptr, p_post, p_sign,
-            p_proj, p_k, p_e, post_slot, always, ints, lif, ws, input_cur, explore, std, half,
-            learn, elig, tp, carry, powers, record, raster, action, steps, silent, pm_spikes):
+            p_proj, p_k, p_e, post_slot, always, reach, ints, lif, ws, input_cur, explore, std,
+            half, learn, elig, tp, carry, powers, record, raster, action, steps, silent,
+            pm_spikes):
     """All networks, on this thread."""
     _check_shapes(st, visits, pos_b, ws, learn, elig, record, raster, action, steps, silent,
                   pm_spikes)
     _decide_range(0, st.shape[0], st, visits, pos_b, table, g_bias, f_ptr, f_post, f_w,
-                  p_ptr, p_post, p_sign, p_proj, p_k, p_e, post_slot, always, ints, lif, ws,
-                  input_cur, explore, std, half, learn, elig, tp, carry, powers, record, raster,
-                  action, steps, silent, pm_spikes)
+                  p_ptr, p_post, p_sign, p_proj, p_k, p_e, post_slot, always, reach, ints, lif,
+                  ws, input_cur, explore, std, half, learn, elig, tp, carry, powers, record,
+                  raster, action, steps, silent, pm_spikes)
 
 
 @jit.njit(parallel=True)
 def _decide_parallel(n_chunks, st, visits, pos_b, table, g_bias, f_ptr, f_post, f_w, p_ptr,
-                     p_post, p_sign, p_proj, p_k, p_e, post_slot, always, ints, lif, ws, input_cur,
-                     explore, std, half, learn, elig, tp, carry, powers, record, raster,
+                     p_post, p_sign, p_proj, p_k, p_e, post_slot, always, reach, ints, lif, ws,
+                     input_cur, explore, std, half, learn, elig, tp, carry, powers, record, raster,
                      action, steps, silent, pm_spikes):
     """All networks as ``n_chunks`` work items over numba's threads."""
     _check_shapes(st, visits, pos_b, ws, learn, elig, record, raster, action, steps, silent,
@@ -307,8 +377,8 @@ def _decide_parallel(n_chunks, st, visits, pos_b, table, g_bias, f_ptr, f_post, 
     for k in jit.prange(n_chunks):
         _decide_range(k * size, min(B, (k + 1) * size), st, visits, pos_b, table, g_bias,
                       f_ptr, f_post, f_w, p_ptr, p_post, p_sign, p_proj, p_k, p_e, post_slot,
-                      always, ints, lif, ws, input_cur, explore, std, half, learn, elig, tp, carry,
-                      powers, record, raster, action, steps, silent, pm_spikes)
+                      always, reach, ints, lif, ws, input_cur, explore, std, half, learn, elig, tp,
+                      carry, powers, record, raster, action, steps, silent, pm_spikes)
 
 
 @jit.njit
