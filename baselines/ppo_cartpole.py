@@ -26,7 +26,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from snnctl.tasks.cartpole import CartPoleParams, boxes, solved_at_episode
 
-from .ppo import ACTIVATIONS, PPOConfig
+from .ppo_config import ACTIVATIONS, PPOConfig
 
 Row = dict[str, Any]
 

@@ -49,7 +49,7 @@ CONFIG_DATACLASSES = {
     "BDMSNNConfig": ("snnctl.snn.config", "BDMSNNConfig"),
     "PDConfig": ("baselines.classical", "PDConfig"),
     "LQRConfig": ("baselines.classical", "LQRConfig"),
-    "PPOConfig": ("baselines.ppo", "PPOConfig"),
+    "PPOConfig": ("baselines.ppo_config", "PPOConfig"),
     "SerialConfig": ("snnctl.hardware.config", "SerialConfig"),
 }
 """The config dataclasses a checkpoint may hold, by their plain-data name (modules are

@@ -48,6 +48,10 @@ WARNING = ("snnctl-migrate-checkpoint: WARNING: a format-1 checkpoint is a pickl
            "a checkpoint from a source you trust.")
 
 
+LEGACY_PPO_CONFIG_GLOBAL = "baselines.ppo.PPOConfig"
+"""Where a format-1 checkpoint names :class:`baselines.ppo_config.PPOConfig` (it moved)."""
+
+
 def legacy_globals() -> list[tuple[Callable[..., Any], str]]:
     """The (object, pickled name) pairs a format-1 checkpoint of snnctl's built-in
     controllers names, beyond what ``torch.load(weights_only=True)`` allows anyway."""
@@ -56,7 +60,7 @@ def legacy_globals() -> list[tuple[Callable[..., Any], str]]:
     import numpy.random.bit_generator as np_bitgen
 
     from baselines.classical import LQRConfig, PDConfig
-    from baselines.ppo import PPOConfig
+    from baselines.ppo_config import PPOConfig
 
     from .envs.ball_on_plate import PlateBatch
     from .envs.decision import DecisionParams
@@ -76,6 +80,7 @@ def legacy_globals() -> list[tuple[Callable[..., Any], str]]:
     out: list[tuple[Callable[..., Any], str]] = [(c, f"{c.__module__}.{c.__qualname__}")
                                                  for c in classes]
     out.append((RunSpec, LEGACY_CHECKPOINT_GLOBAL))     # RunSpec lived in snnctl.runner then
+    out.append((PPOConfig, LEGACY_PPO_CONFIG_GLOBAL))   # PPOConfig lived in baselines.ppo
     out.append((np.dtype, "numpy.dtype"))
     # The unpickler restores a dtype's state only if its class (numpy.dtypes.*DType) is allowed.
     out += [(getattr(np.dtypes, n), f"numpy.dtypes.{n}") for n in dir(np.dtypes)

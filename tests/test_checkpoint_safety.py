@@ -81,15 +81,17 @@ def region_run(tmp_path_factory) -> Path:
 
 @contextlib.contextmanager
 def format_1_names():
-    """Pickle as format 1 did: RunSpec was then snnctl.runner.RunSpec (it is re-exported
-    there; its module is snnctl.spec now)."""
+    """Pickle as format 1 did: RunSpec was then snnctl.runner.RunSpec and PPOConfig
+    baselines.ppo.PPOConfig (both are re-exported there; their modules are snnctl.spec and
+    baselines.ppo_config now)."""
+    from baselines.ppo_config import PPOConfig
     from snnctl.spec import RunSpec
-    saved = RunSpec.__module__
-    RunSpec.__module__ = "snnctl.runner"
+    saved = RunSpec.__module__, PPOConfig.__module__
+    RunSpec.__module__, PPOConfig.__module__ = "snnctl.runner", "baselines.ppo"
     try:
         yield
     finally:
-        RunSpec.__module__ = saved
+        RunSpec.__module__, PPOConfig.__module__ = saved
 
 
 def format_1_spec(spec_obj):
@@ -671,3 +673,21 @@ def test_env_state_is_a_snapshot_and_rejects_what_does_not_fit():
     bad = {**data, "noise": {**data["noise"], "generators": [{"bit_generator": "os.system"}]}}
     with pytest.raises(ValueError, match="bit_generator='os.system' is not one of"):
         plate_batch_from_data(bad, PLANT, DecisionParams())
+
+
+def test_a_format_1_checkpoint_naming_the_old_ppo_config_migrates(tmp_path):
+    """PPOConfig moved from baselines.ppo to baselines.ppo_config; a format-1 checkpoint
+    that pickled it under the old name still migrates, with the same config."""
+    from baselines.ppo_config import PPOConfig
+    from snnctl.migrate import migrate_checkpoint
+
+    cut = tmp_path / "cut"
+    runner.run(spec(), cut)
+    ck = checkpoint.read_checkpoint(cut)
+    ppo = PPOConfig(n_envs=4, learning_rate=1e-4)
+    checkpoint.save_checkpoint(cut / checkpoint.CHECKPOINT_FILE,
+                               dataclasses.replace(ck, spec=dataclasses.replace(ck.spec, ppo=ppo)))
+    legacy = write_v1(cut, tmp_path / "v1" / checkpoint.CHECKPOINT_FILE)
+    out = tmp_path / "out" / checkpoint.CHECKPOINT_FILE
+    migrate_checkpoint(legacy, out)
+    assert checkpoint.read_checkpoint(out).spec.ppo == ppo
