@@ -18,7 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import logging
+import os
 import sys
+import threading
 import types
 import typing
 from collections.abc import Callable
@@ -34,7 +37,7 @@ NODES: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "task": ("snnctl.envs.decision", "DecisionParams", ()),
     "eval": ("snnctl.evaluation.metrics", "MetricsParams", ("fs_hz", "target_half_width_m")),
     "serial": ("snnctl.hardware.config", "SerialConfig", ()),
-    "ppo": ("baselines.ppo", "PPOConfig", ()),
+    "ppo": ("baselines.ppo_config", "PPOConfig", ()),
 }
 """Config nodes whose schema is a library dataclass."""
 
@@ -417,15 +420,20 @@ def _fmt(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def main() -> None:
-    """Console entry point ``snnctl``."""
+def main() -> bool:
+    """``snnctl`` in this process. Exits with the first failed job's code; returns True when
+    one single (not multirun) job ran and succeeded."""
     import hydra
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
 
     register_schemas()
     exit_codes: list[int] = []
+    single: list[bool] = []
 
     @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
     def _app(cfg) -> int:
+        single.append(HydraConfig.get().mode == RunMode.RUN)
         code = _task(cfg)
         exit_codes.append(code)
         return code
@@ -434,10 +442,23 @@ def main() -> None:
     bad = [c for c in exit_codes if c]
     if bad:
         sys.exit(bad[0])
+    return single == [True] and exit_codes == [0]
+
+
+def console_main() -> None:
+    """Console entry point ``snnctl``: :func:`main`, then, after a single successful run with
+    every output written, flushed and closed, exit without the interpreter's teardown of
+    torch, numba and the rest (0.3-0.5 s that do nothing for a finished run). A multirun, a
+    failure, or a process with other threads still running exits the usual way."""
+    if main() and threading.active_count() == 1:
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
 
 
 if __name__ == "__main__":
-    main()
+    console_main()
 
 
 try:  # Hydra callbacks are only needed (and importable) inside a Hydra run.

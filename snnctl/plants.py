@@ -19,6 +19,7 @@ import numpy as np
 
 from .envs.decision import DecisionParams
 from .evaluation.metrics import REQUIRED_METRIC_KEYS, compute_metrics, latency_stats_us
+from .evaluation.plot_worker import PlotJob
 from .evaluation.runfiles import CARTPOLE_COLUMNS, CARTPOLE_METRIC_KEYS, TRAJECTORY_COLUMNS
 from .spec import RunSpec
 from .tasks.cartpole import CartPoleParams, solved_at_episode
@@ -58,8 +59,9 @@ class Plant(Protocol):
                 meta: dict[str, Any]) -> dict[str, Any]:
         """``metrics.json`` of a run (``meta`` holds the run's description)."""
 
-    def plot(self, run_dir: Path) -> None:
-        """The run's figures in ``run_dir / "plots"``."""
+    def plot_job(self, run_dir: Path, spec: RunSpec) -> PlotJob:
+        """The call that draws the run's figures in ``run_dir / "plots"``
+        (:mod:`snnctl.evaluation.plot_worker` runs it)."""
 
 
 class PlatePlant:
@@ -123,9 +125,11 @@ class PlatePlant:
                 meta: dict[str, Any]) -> dict[str, Any]:
         return compute_metrics(traj, spec.metrics, meta=meta)
 
-    def plot(self, run_dir: Path) -> None:
-        from .evaluation.plots import plot_run
-        plot_run(run_dir)
+    def plot_job(self, run_dir: Path, spec: RunSpec) -> PlotJob:
+        # The evaluation parameters and label are given, so it can draw while the metrics
+        # are computed.
+        return PlotJob("plot_run", {"run_dir": str(run_dir), "params": spec.metrics.to_dict(),
+                                    "label": spec.controller}, needs_metrics=False)
 
 
 class CartPolePlant:
@@ -185,9 +189,9 @@ class CartPolePlant:
             out[f"decision_us_{k}"] = v if np.isfinite(v) else None
         return out
 
-    def plot(self, run_dir: Path) -> None:
-        from .evaluation.plots import plot_returns
-        plot_returns(run_dir)
+    def plot_job(self, run_dir: Path, spec: RunSpec) -> PlotJob:
+        # The returns figure reads the episode returns from metrics.json.
+        return PlotJob("plot_returns", {"run_dir": str(run_dir)}, needs_metrics=True)
 
 
 def episode_ends(traj: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

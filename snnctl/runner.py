@@ -42,6 +42,7 @@ from .checkpoint import (
 )
 from .controllers.base import Controller
 from .evaluation.metrics import incomplete_metrics
+from .evaluation.plot_worker import PlotWorker, run_plot_job
 from .evaluation.runfiles import (
     METRICS_FILE,
     TRAJECTORY_FILE,
@@ -307,17 +308,28 @@ def run(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
 
     spec = with_training(spec, run_dir)    # a training phase: the checkpoint it trained
     spec = with_checkpoint_config(spec)
-    ctrl = make_controller(spec, run_dir)  # loads spec.checkpoint before anything is written
-    run_dir.mkdir(parents=True, exist_ok=True)
-    env = make_env(spec, run_dir)
+    plots = _plot_worker(spec)
     try:
-        obs, _ = env.reset(seed=spec.seed)
-        ctrl.reset(batch=1, seed=spec.seed)
-        loop = _Loop(spec, run_dir, env, ctrl, obs=obs, start_step=0, episode=0,
-                     recorder=_Recorder())
-        return loop.run()
+        ctrl = make_controller(spec, run_dir)  # loads spec.checkpoint before anything is written
+        run_dir.mkdir(parents=True, exist_ok=True)
+        env = make_env(spec, run_dir)
+        try:
+            obs, _ = env.reset(seed=spec.seed)
+            ctrl.reset(batch=1, seed=spec.seed)
+            loop = _Loop(spec, run_dir, env, ctrl, obs=obs, start_step=0, episode=0,
+                         recorder=_Recorder(), plots=plots)
+            return loop.run()
+        finally:
+            env.close()
     finally:
-        env.close()
+        if plots is not None:
+            plots.close()
+
+
+def _plot_worker(spec: RunSpec) -> PlotWorker | None:
+    """The run's plot worker, started before the controller and env are built (so that it has
+    imported the plotting stack by the end of a short run); None without ``spec.plots``."""
+    return PlotWorker() if spec.plots else None
 
 
 def _ppo_training_run(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
@@ -349,7 +361,8 @@ def _ppo_training_run(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
     metrics = plant.metrics(traj, spec, meta)
     write_metrics_json(run_dir / METRICS_FILE, metrics, plant.metric_keys)
     if spec.plots:
-        plant.plot(run_dir)
+        job = plant.plot_job(run_dir, spec)
+        run_plot_job(job.function, job.kwargs)
     return metrics
 
 
@@ -370,6 +383,7 @@ def resume(path: str | Path, spec_override: RunSpec | None = None) -> dict[str, 
     ctrl = _controller_to_restore(spec, run_dir)
     load_controller_state(ctrl, ck.controller, where)
     env = make_env(spec, run_dir)
+    plots = _plot_worker(spec)
     try:
         env.reset(seed=spec.seed)
         try:
@@ -379,9 +393,11 @@ def resume(path: str | Path, spec_override: RunSpec | None = None) -> dict[str, 
                                          f"{one_line(exc)[:300]}") from None
         recorder = _Recorder(columns={k: list(v) for k, v in ck.trajectory.items()})
         loop = _Loop(spec, run_dir, env, ctrl, obs=ck.obs, start_step=ck.step,
-                     episode=ck.episode, recorder=recorder, wall_s=ck.wall_s)
+                     episode=ck.episode, recorder=recorder, wall_s=ck.wall_s, plots=plots)
         return loop.run()
     finally:
+        if plots is not None:
+            plots.close()
         env.close()
 
 
@@ -421,8 +437,11 @@ def _restore_env(env, state: Any) -> None:
 
 class _Loop:
     def __init__(self, spec: RunSpec, run_dir: Path, env, ctrl: Controller, *, obs, start_step,
-                 episode, recorder: _Recorder, wall_s: float = 0.0):
+                 episode, recorder: _Recorder, wall_s: float = 0.0,
+                 plots: PlotWorker | None = None):
         self.spec, self.run_dir, self.env, self.ctrl = spec, run_dir, env, ctrl
+        self.plots = plots
+        """The worker that draws the figures of a completed run (None: no figures)."""
         self.wall_before_s = float(wall_s)
         """Wall time of the run's earlier segments (a resumed run), s."""
         self.t_start = time.perf_counter()
@@ -444,6 +463,7 @@ class _Loop:
         tb = RunLogger(self.run_dir / "tb", spec, purge_step=self.step, controller=self.ctrl)
         bar = Progress(spec, self.step)
         snapshots = set(spec.snapshot_steps)
+        plots = self.plots
         self.t_start = time.perf_counter()
         try:
             try:
@@ -468,8 +488,10 @@ class _Loop:
                 raise
             completed = self._done()
             self._save_checkpoint(completed=completed)
-            metrics = self._write_outputs(completed, tb)
+            metrics = self._write_outputs(completed, tb, plots)
         finally:
+            if plots is not None:
+                plots.close()
             bar.close()
             tb.close()
         if signals.signum is not None and not completed:
@@ -536,10 +558,17 @@ class _Loop:
         write_snapshot_record(folder, controller=self.spec.controller, seed=self.spec.seed,
                               budget=self.step, env_steps=self.step, wall_s=wall_s)
 
-    def _write_outputs(self, completed: bool, tb) -> dict[str, Any]:
+    def _write_outputs(self, completed: bool, tb, plots: PlotWorker | None = None
+                       ) -> dict[str, Any]:
+        """trajectory.csv, metrics.json, TensorBoard's final scalars and (a completed run
+        with ``plots``) the figures, drawn by the worker while the metrics are computed."""
         spec = self.spec
         traj = self.rec.arrays()
         write_trajectory_csv(self.run_dir / TRAJECTORY_FILE, traj, self.plant.columns)
+        job = self.plant.plot_job(self.run_dir, spec) if plots is not None and completed \
+            else None
+        if plots is not None and job is not None and not job.needs_metrics:
+            plots.submit(job)
         from .training import run_meta
 
         meta = {"seed": spec.seed, "controller": spec.controller, "mode": spec.mode,
@@ -561,8 +590,10 @@ class _Loop:
                        "params": spec.metrics.to_dict()}
         write_metrics_json(self.run_dir / METRICS_FILE, metrics, self.plant.metric_keys)
         tb.log_final(metrics)
-        if spec.plots and completed:
-            self.plant.plot(self.run_dir)
+        if plots is not None and job is not None:
+            if job.needs_metrics:
+                plots.submit(job)
+            plots.wait()
         return metrics
 
 

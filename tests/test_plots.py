@@ -69,3 +69,69 @@ def test_run_plots_and_the_comparison_note_the_resting_ball(tmp_path):
     assert any(p.name == "error_psd.png" for p in paths)
     assert compare_main([str(tmp_path), "--out", str(tmp_path / "report")]) == 0
     assert (tmp_path / "report" / "error_psd.png").stat().st_size > 5000
+
+
+# ---- the plot worker: a run's figures drawn by a second process, the same as in process ----
+
+def _plate_run_folder(tmp_path, name="run"):
+    """A run folder with a trajectory and metrics, as a plate run leaves it before its plots."""
+    run = tmp_path / name
+    traj = resting_trajectory(1)
+    write_trajectory_csv(run / "trajectory.csv", traj)
+    write_metrics_json(run / "metrics.json", compute_metrics(
+        traj, PARAMS, meta={"controller": "lqr", "seed": 1, "mode": "sim",
+                               "completed": True}))
+    return run
+
+
+def test_the_plot_worker_draws_the_same_figures_as_the_process(tmp_path):
+    from snnctl.evaluation.plot_worker import PlotJob, PlotWorker
+
+    by_worker = _plate_run_folder(tmp_path, "worker")
+    here = _plate_run_folder(tmp_path, "here")
+    worker = PlotWorker()
+    worker.submit(PlotJob("plot_run", {"run_dir": str(by_worker), "params": PARAMS.to_dict(),
+                                       "label": "lqr"}, needs_metrics=False))
+    worker.wait()
+    plot_run(here)                                  # params and label from metrics.json
+    names = sorted(p.name for p in (here / "plots").glob("*.png"))
+    assert len(names) == 5
+    assert sorted(p.name for p in (by_worker / "plots").glob("*.png")) == names
+    for name in names:
+        assert (by_worker / "plots" / name).read_bytes() == (here / "plots" / name).read_bytes()
+
+
+def test_a_failed_plot_job_is_an_error_that_names_the_run(tmp_path):
+    import pytest
+
+    from snnctl.evaluation.plot_worker import PlotJob, PlotWorker
+
+    missing = tmp_path / "no_such_run"
+    worker = PlotWorker()
+    worker.submit(PlotJob("plot_run", {"run_dir": str(missing)}, needs_metrics=False))
+    with pytest.raises(RuntimeError, match="no_such_run") as err:
+        worker.wait()
+    assert "trajectory.csv" in str(err.value)       # the worker's own error is in the message
+
+
+def test_without_a_worker_the_job_runs_in_process_and_a_closed_worker_exits(tmp_path,
+                                                                            monkeypatch):
+    import sys
+
+    import pytest
+
+    from snnctl.evaluation.plot_worker import PlotJob, PlotWorker, run_plot_job
+
+    idle = PlotWorker()
+    proc = idle._proc
+    assert proc is not None and proc.poll() is None
+    idle.close()                                    # no job: the worker exits by itself
+    assert proc.returncode == 0
+    monkeypatch.setattr(sys, "executable", str(tmp_path / "no_python_here"))
+    run = _plate_run_folder(tmp_path)
+    worker = PlotWorker()                           # cannot start: the job runs here
+    worker.submit(PlotJob("plot_run", {"run_dir": str(run)}, needs_metrics=False))
+    worker.wait()
+    assert len(list((run / "plots").glob("*.png"))) == 5
+    with pytest.raises(ValueError, match="'plot_everything' is unknown; allowed"):
+        run_plot_job("plot_everything", {})

@@ -249,16 +249,21 @@ class _Tables(NamedTuple):
 V_BINS = 4
 """Velocity bins of :class:`_Tables` (fast -, slow -, slow +, fast +)."""
 
-_TABLES: tuple[DecisionParams | None, _Tables | None] = (None, None)
+TABLES_CACHE_SIZE = 16
+"""Parameter sets whose tables :func:`_tables` keeps (a run has a few: the env's and the
+controller's are distinct objects, so a one-entry cache rebuilt them on every other call)."""
+
+_TABLES: dict[int, tuple[DecisionParams, _Tables]] = {}
+"""The cache of :func:`_tables`, by ``id(params)`` (the entry holds ``params``, so the id is
+not reused while it is cached)."""
 
 
 def _tables(params: DecisionParams) -> _Tables:
-    """The lookup tables of ``params`` (a one-entry cache by identity: a decision of a small
-    batch then costs a few NumPy operations, each about a microsecond)."""
-    global _TABLES
-    cached_params, tables = _TABLES
-    if cached_params is params and tables is not None:
-        return tables
+    """The lookup tables of ``params`` (cached by identity: a decision of a small batch then
+    costs a few NumPy operations, each about a microsecond)."""
+    hit = _TABLES.get(id(params))
+    if hit is not None and hit[0] is params:
+        return hit[1]
     ns = params.state_space
     first = np.array([0, 2, 4, 5, 7]) if ns == 9 else np.array([0, 2, 4, 6, 8])
     state = np.zeros(5 * V_BINS, dtype=np.int64)
@@ -302,7 +307,9 @@ def _tables(params: DecisionParams) -> _Tables:
         reward_not_closer=np.array([-params.penalty_away_far, -params.penalty_away_near,
                                     params.reward_target, -params.penalty_away_near,
                                     -params.penalty_away_far]))
-    _TABLES = (params, tables)
+    if len(_TABLES) >= TABLES_CACHE_SIZE:
+        _TABLES.clear()
+    _TABLES[id(params)] = (params, tables)
     return tables
 
 

@@ -32,6 +32,7 @@ from .runfiles import (
     CARTPOLE_METRIC_KEYS,
     METRICS_FILE,
     PLOTS_DIR,
+    TRAJECTORY_COLUMNS,
     TRAJECTORY_FILE,
     read_metrics_json,
     read_trajectory_csv,
@@ -257,11 +258,48 @@ def write_overlay_figures(out_dir: PathLike, runs: Labelled,
     (see :func:`figure_psd`); ``params`` gives the target half width and the cut-off.
     """
     out = Path(out_dir)
-    figures = (figure_trajectory(runs, params.target_half_width_m),
-               figure_distance(runs, params.target_half_width_m),
-               figure_error(runs), figure_tilt(runs),
-               figure_psd(spectra, params.cutoff_hz, psd_note, axis_notes))
+    figures = overlay_figures(runs, spectra, params, psd_note, axis_notes)
     return [save_figure(fig, out / name) for fig, name in zip(figures, FIGURE_FILES)]
+
+
+def overlay_figures(runs: Labelled, spectra: Sequence[tuple[str, np.ndarray, np.ndarray]],
+                    params: MetricsParams, psd_note: str = "",
+                    axis_notes: Sequence[Sequence[str]] = ((), ())) -> tuple[Figure, ...]:
+    """The five figures of :data:`FIGURE_FILES` (see :func:`write_overlay_figures`)."""
+    return (figure_trajectory(runs, params.target_half_width_m),
+            figure_distance(runs, params.target_half_width_m),
+            figure_error(runs), figure_tilt(runs),
+            figure_psd(spectra, params.cutoff_hz, psd_note, axis_notes))
+
+
+WARM_UP_STEPS = 5000
+"""Length of :func:`warm_up`'s made-up run (a default run's)."""
+WARM_UP_DECAY_S = 5.0
+"""Time constant of its made-up ball's decaying oscillation, s."""
+WARM_UP_AMPLITUDE_M = 0.05
+"""Its initial amplitude, m."""
+WARM_UP_FREQ_HZ = 0.5
+"""Its frequency, Hz."""
+
+
+def warm_up(params: MetricsParams | None = None) -> None:
+    """Draw a run's five figures, in memory (nothing is written), for a made-up run: a ball in
+    a decaying oscillation. The first figures of a process cost about twice the next (fonts,
+    text layouts, the mathtext parser: all cached); the plot worker pays that while the run
+    steps."""
+    p = params or MetricsParams()
+    t = (np.arange(WARM_UP_STEPS) + 1) / p.fs_hz
+    traj = {c: np.zeros(WARM_UP_STEPS) for c in TRAJECTORY_COLUMNS}
+    traj["step"], traj["t_s"] = np.arange(WARM_UP_STEPS, dtype=np.float64), t
+    wave = WARM_UP_AMPLITUDE_M * np.exp(-t / WARM_UP_DECAY_S)
+    traj["true_x_m"] = wave * np.cos(2 * np.pi * WARM_UP_FREQ_HZ * t)
+    traj["true_y_m"] = wave * np.sin(2 * np.pi * WARM_UP_FREQ_HZ * t)
+    traj["tilt_cmd_x_rad"], traj["tilt_cmd_y_rad"] = -traj["true_x_m"], -traj["true_y_m"]
+    traj["x_m"], traj["y_m"] = traj["true_x_m"], traj["true_y_m"]
+    psd = psd_for_plot(traj, p)
+    for fig in overlay_figures([("warm-up", traj)], [("warm-up", psd.f_hz, psd.psd)], p):
+        FigureCanvasAgg(fig)
+        fig.savefig(io.BytesIO(), format="png", dpi=DPI)
 
 
 def run_params(metrics: Mapping[str, object] | None) -> MetricsParams:
@@ -272,27 +310,32 @@ def run_params(metrics: Mapping[str, object] | None) -> MetricsParams:
     return MetricsParams()
 
 
-def plot_run(run_dir: PathLike) -> list[Path]:
+def plot_run(run_dir: PathLike, params: Mapping[str, object] | None = None,
+             label: str | None = None) -> list[Path]:
     """Write ``plots/`` of one run folder: trajectory on the plate, distance to target and
     per-axis error over time, commanded tilts, error PSD per axis (the evaluation window).
 
-    Reads ``trajectory.csv`` and, when present, the parameters recorded in ``metrics.json``
-    (otherwise :class:`MetricsParams` defaults). Returns the PNG paths.
+    Reads ``trajectory.csv``; the evaluation ``params`` (:meth:`MetricsParams.to_dict`) and
+    the run's ``label`` are the ones given, else those recorded in ``metrics.json`` when
+    present (else :class:`MetricsParams` defaults and the folder's name). Returns the PNG
+    paths.
     """
     run = Path(run_dir)
     traj = read_trajectory_csv(run / TRAJECTORY_FILE)
     metrics: dict[str, object] = {}
-    if (run / METRICS_FILE).exists():
+    if (params is None or label is None) and (run / METRICS_FILE).exists():
         metrics = read_metrics_json(run / METRICS_FILE)
-    params = run_params(metrics)
-    label = str(metrics.get("controller", run.name))
-    psd = psd_for_plot(traj, params)
-    note = "" if psd.nperseg == params.nperseg else \
-        f"(nperseg={psd.nperseg}: run shorter than {params.nperseg})"
+    if params is not None:
+        metrics["params"] = params
+    evaluation = run_params(metrics)
+    label = label if label is not None else str(metrics.get("controller", run.name))
+    psd = psd_for_plot(traj, evaluation)
+    note = "" if psd.nperseg == evaluation.nperseg else \
+        f"(nperseg={psd.nperseg}: run shorter than {evaluation.nperseg})"
     axis_notes = [[constant_note(label, k, v)] if v is not None else [] for k, v in
                   enumerate(psd.constant_m)]
     return write_overlay_figures(run / PLOTS_DIR, [(label, traj)],
-                                 [(label, psd.f_hz, psd.psd)], params, note, axis_notes)
+                                 [(label, psd.f_hz, psd.psd)], evaluation, note, axis_notes)
 
 
 RETURNS_FILE = "episode_returns.png"
