@@ -328,8 +328,10 @@ def run(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
 
 def _plot_worker(spec: RunSpec) -> PlotWorker | None:
     """The run's plot worker, started before the controller and env are built (so that it has
-    imported the plotting stack by the end of a short run); None without ``spec.plots``."""
-    return PlotWorker() if spec.plots else None
+    imported the plotting stack by the end of a short run). None without ``spec.plots``, and
+    for a real plate (``mode="serial"``: no second process competes with its real-time loop;
+    its figures are drawn in process once the plate is done)."""
+    return PlotWorker() if spec.plots and spec.mode != "serial" else None
 
 
 def _ppo_training_run(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
@@ -382,23 +384,25 @@ def resume(path: str | Path, spec_override: RunSpec | None = None) -> dict[str, 
                          f"nothing to resume")
     ctrl = _controller_to_restore(spec, run_dir)
     load_controller_state(ctrl, ck.controller, where)
-    env = make_env(spec, run_dir)
     plots = _plot_worker(spec)
     try:
-        env.reset(seed=spec.seed)
+        env = make_env(spec, run_dir)
         try:
-            _restore_env(env, ck.env)
-        except (ValueError, KeyError, TypeError) as exc:
-            raise CheckpointError(where, f"its env state does not fit this run's env: "
-                                         f"{one_line(exc)[:300]}") from None
-        recorder = _Recorder(columns={k: list(v) for k, v in ck.trajectory.items()})
-        loop = _Loop(spec, run_dir, env, ctrl, obs=ck.obs, start_step=ck.step,
-                     episode=ck.episode, recorder=recorder, wall_s=ck.wall_s, plots=plots)
-        return loop.run()
+            env.reset(seed=spec.seed)
+            try:
+                _restore_env(env, ck.env)
+            except (ValueError, KeyError, TypeError) as exc:
+                raise CheckpointError(where, f"its env state does not fit this run's env: "
+                                             f"{one_line(exc)[:300]}") from None
+            recorder = _Recorder(columns={k: list(v) for k, v in ck.trajectory.items()})
+            loop = _Loop(spec, run_dir, env, ctrl, obs=ck.obs, start_step=ck.step,
+                         episode=ck.episode, recorder=recorder, wall_s=ck.wall_s, plots=plots)
+            return loop.run()
+        finally:
+            env.close()
     finally:
         if plots is not None:
             plots.close()
-        env.close()
 
 
 def _controller_to_restore(spec: RunSpec, run_dir: Path) -> Controller:
@@ -463,7 +467,6 @@ class _Loop:
         tb = RunLogger(self.run_dir / "tb", spec, purge_step=self.step, controller=self.ctrl)
         bar = Progress(spec, self.step)
         snapshots = set(spec.snapshot_steps)
-        plots = self.plots
         self.t_start = time.perf_counter()
         try:
             try:
@@ -488,10 +491,8 @@ class _Loop:
                 raise
             completed = self._done()
             self._save_checkpoint(completed=completed)
-            metrics = self._write_outputs(completed, tb, plots)
+            metrics = self._write_outputs(completed, tb)
         finally:
-            if plots is not None:
-                plots.close()
             bar.close()
             tb.close()
         if signals.signum is not None and not completed:
@@ -558,17 +559,17 @@ class _Loop:
         write_snapshot_record(folder, controller=self.spec.controller, seed=self.spec.seed,
                               budget=self.step, env_steps=self.step, wall_s=wall_s)
 
-    def _write_outputs(self, completed: bool, tb, plots: PlotWorker | None = None
-                       ) -> dict[str, Any]:
+    def _write_outputs(self, completed: bool, tb) -> dict[str, Any]:
         """trajectory.csv, metrics.json, TensorBoard's final scalars and (a completed run
-        with ``plots``) the figures, drawn by the worker while the metrics are computed."""
+        with ``spec.plots``) the figures, drawn by the worker while the metrics are computed
+        (in process without one)."""
         spec = self.spec
         traj = self.rec.arrays()
         write_trajectory_csv(self.run_dir / TRAJECTORY_FILE, traj, self.plant.columns)
-        job = self.plant.plot_job(self.run_dir, spec) if plots is not None and completed \
-            else None
-        if plots is not None and job is not None and not job.needs_metrics:
-            plots.submit(job)
+        job = self.plant.plot_job(self.run_dir, spec) if spec.plots and completed else None
+        worker = self.plots
+        if job is not None and worker is not None and not job.needs_metrics:
+            worker.submit(job)
         from .training import run_meta
 
         meta = {"seed": spec.seed, "controller": spec.controller, "mode": spec.mode,
@@ -590,10 +591,12 @@ class _Loop:
                        "params": spec.metrics.to_dict()}
         write_metrics_json(self.run_dir / METRICS_FILE, metrics, self.plant.metric_keys)
         tb.log_final(metrics)
-        if plots is not None and job is not None:
+        if job is not None and worker is None:
+            run_plot_job(job.function, job.kwargs)
+        elif job is not None and worker is not None:
             if job.needs_metrics:
-                plots.submit(job)
-            plots.wait()
+                worker.submit(job)
+            worker.wait()
         return metrics
 
 

@@ -82,7 +82,7 @@ class RunSpec:
     serial: Any = None
     """:class:`snnctl.hardware.config.SerialConfig` for ``mode="serial"``."""
     ppo: Any = None
-    """:class:`baselines.ppo.PPOConfig` for ``mode="ppo"`` / ``controller="ppo"``."""
+    """:class:`baselines.ppo_config.PPOConfig` for ``mode="ppo"`` / ``controller="ppo"``."""
     checkpoint: str | None = None
     """Start the controller from this checkpoint (a run folder or a ``checkpoint.pt``)."""
     ppo_cache_dir: str | None = None

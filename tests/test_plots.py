@@ -89,13 +89,17 @@ def test_the_plot_worker_draws_the_same_figures_as_the_process(tmp_path):
 
     by_worker = _plate_run_folder(tmp_path, "worker")
     here = _plate_run_folder(tmp_path, "here")
+    from snnctl.evaluation.plots import FIGURE_FILES
+
     worker = PlotWorker()
+    proc = worker._proc
     worker.submit(PlotJob("plot_run", {"run_dir": str(by_worker), "params": PARAMS.to_dict(),
                                        "label": "lqr"}, needs_metrics=False))
     worker.wait()
+    assert proc is not None and proc.returncode == 0    # the worker drew, not the fallback
     plot_run(here)                                  # params and label from metrics.json
     names = sorted(p.name for p in (here / "plots").glob("*.png"))
-    assert len(names) == 5
+    assert names == sorted(FIGURE_FILES)
     assert sorted(p.name for p in (by_worker / "plots").glob("*.png")) == names
     for name in names:
         assert (by_worker / "plots" / name).read_bytes() == (here / "plots" / name).read_bytes()
@@ -122,16 +126,40 @@ def test_without_a_worker_the_job_runs_in_process_and_a_closed_worker_exits(tmp_
 
     from snnctl.evaluation.plot_worker import PlotJob, PlotWorker, run_plot_job
 
-    idle = PlotWorker()
-    proc = idle._proc
-    assert proc is not None and proc.poll() is None
-    idle.close()                                    # no job: the worker exits by itself
-    assert proc.returncode == 0
+    with PlotWorker() as idle:                      # left without a job: stopped at once
+        proc = idle._proc
+        assert proc is not None and proc.poll() is None
+    assert proc.returncode is not None
     monkeypatch.setattr(sys, "executable", str(tmp_path / "no_python_here"))
     run = _plate_run_folder(tmp_path)
     worker = PlotWorker()                           # cannot start: the job runs here
     worker.submit(PlotJob("plot_run", {"run_dir": str(run)}, needs_metrics=False))
     worker.wait()
-    assert len(list((run / "plots").glob("*.png"))) == 5
+    assert len(list((run / "plots").glob("*.png"))) == 5    # (the five FIGURE_FILES)
     with pytest.raises(ValueError, match="'plot_everything' is unknown; allowed"):
         run_plot_job("plot_everything", {})
+
+
+def test_a_run_that_fails_stops_its_plot_worker(tmp_path, monkeypatch):
+    """A run whose env cannot be made leaves no plot worker behind."""
+    import pytest
+
+    from snnctl import runner
+    from snnctl.spec import RunSpec
+
+    started = []
+
+    class Recorded(runner.PlotWorker):
+        def __init__(self):
+            super().__init__()
+            started.append(self._proc)
+
+    def no_env(spec, run_dir):
+        raise OSError("no plate here")
+
+    monkeypatch.setattr(runner, "PlotWorker", Recorded)
+    monkeypatch.setattr(runner, "make_env", no_env)
+    with pytest.raises(OSError, match="no plate here"):
+        runner.run(RunSpec(controller="lqr", steps=1200, progress="none"), tmp_path / "run")
+    assert len(started) == 1 and started[0] is not None
+    assert started[0].returncode is not None        # stopped and reaped

@@ -1,4 +1,4 @@
-# PPO on Gymnasium's CartPole-v1 (baselines.ppo_cartpole; baselines.ppo.PPOConfig fields):
+# PPO on Gymnasium's CartPole-v1 (baselines.ppo_cartpole; baselines.ppo_config.PPOConfig fields):
 # RL Baselines3 Zoo's tuned CartPole-v1 hyperparameters (its linear learning-rate and clip
 # schedules taken at their starting values). The plate-only fields are unused.
 defaults:

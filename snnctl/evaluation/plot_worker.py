@@ -1,29 +1,36 @@
 """A run's figures drawn off its critical path: a worker process that imports the plotting stack
-(matplotlib, scipy.signal) and draws a first figure in memory (fonts, caches: together over a
-second) while the run steps, and draws the run's figures at the end while the run computes and
-writes its metrics.
+(matplotlib, scipy.signal) and draws a made-up run's figures in memory (fonts, caches:
+together over a second) while the run steps, and draws the run's figures at the end while the
+run computes and writes its metrics.
 
-The parent starts :class:`PlotWorker` when the run begins, :meth:`PlotWorker.submit` s one
-:class:`PlotJob` when the trajectory is on disk, and :meth:`PlotWorker.wait` s before it
-returns, so the figures are there when the run is. The job is plain JSON on the worker's stdin
-(the name of a function of :mod:`snnctl.evaluation.plots` and its keyword arguments); the
-worker runs exactly what :func:`run_plot_job` runs in process, so the figures are the same
-whichever draws them. If the worker cannot start or has died, the job runs in process; if the
-job fails, :meth:`PlotWorker.wait` raises with the worker's error. The worker ignores Ctrl-C
-(the parent decides what an interrupt means) and exits when its stdin closes, so it never
-outlives the run.
+The runner starts a :class:`PlotWorker` when the run begins (a context manager: leaving it
+stops the worker), :meth:`PlotWorker.submit` s one :class:`PlotJob` when the trajectory is on
+disk, and :meth:`PlotWorker.wait` s before it returns, so the figures are there when the run
+is. The job is plain JSON on the worker's stdin (the name of a function of
+:mod:`snnctl.evaluation.plots` and its keyword arguments); the worker runs exactly what
+:func:`run_plot_job` runs in process, so the figures are the same whichever draws them. If
+the worker cannot start or has died, the job runs in process (a dead worker's error is
+logged); if the job fails, :meth:`PlotWorker.wait` raises with the worker's error. Leaving
+the worker without waiting for a job (a failed or interrupted run) stops it at once (figures
+are written atomically: none is left half-written). The worker runs in its own session (a
+Ctrl-C at the terminal is the run's to handle), at a lower priority, and exits when its stdin
+closes, so it never outlives the run.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from types import TracebackType
 from typing import IO, Any, NamedTuple
+
+log = logging.getLogger(__name__)
 
 PLOT_FUNCTIONS = ("plot_run", "plot_returns")
 """The functions of :mod:`snnctl.evaluation.plots` a job may name."""
@@ -33,7 +40,15 @@ ERROR_TAIL_CHARS = 4000
 """How much of the worker's error output a failure reports."""
 SINGLE_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                       "NUMBA_NUM_THREADS")
-"""Environment variables set to 1 in the worker (the thread pools of its maths libraries)."""
+"""Environment variables set to 1 in the worker (the thread pools of its maths libraries:
+drawing gains nothing from more, and idle pool threads spin on the run's cores)."""
+WORKER_NICENESS = 10
+"""How much lower the worker's scheduling priority is than the run's (POSIX ``nice``)."""
+_BOOT = ("import sys; root = {root!r}; sys.path.pop(0); "
+         "sys.path.insert(0, root) if root not in sys.path else None; "
+         "from snnctl.evaluation.plot_worker import main; sys.exit(main())")
+"""The worker's ``-c`` program: the snnctl this process imported (not one in the working
+directory; its folder first on the path only if it is not on it already)."""
 
 
 class PlotJob(NamedTuple):
@@ -64,19 +79,29 @@ class PlotWorker:
         self._proc: subprocess.Popen[bytes] | None = None
         self._job: PlotJob | None = None
         env = dict(os.environ)
-        # The worker imports the same snnctl as this process, wherever it was imported from.
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        # One thread per maths library: drawing gains nothing from more, and their idle
-        # threads spin on the cores the run is using.
         env.update({name: "1" for name in SINGLE_THREAD_VARS})
+        root = str(Path(__file__).resolve().parents[2])
+        if os.name == "posix":
+            detach: dict[str, Any] = {"start_new_session": True}
+        else:
+            detach = {"creationflags": getattr(subprocess, "CREATE_NEW_PROCESS_GROUP", 0)}
         try:
             self._errors = tempfile.TemporaryFile()
-            self._proc = subprocess.Popen([sys.executable, "-m", __name__], stdin=subprocess.PIPE,
-                                          stdout=subprocess.DEVNULL, stderr=self._errors,
-                                          env=env)
-        except OSError:
-            self._proc = None                       # (submit runs the job in process)
+            self._proc = subprocess.Popen([sys.executable, "-c", _BOOT.format(root=root)],
+                                          stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                          stderr=self._errors, env=env, **detach)
+        except OSError as exc:
+            log.warning("the plot worker did not start (%s); the figures are drawn in process",
+                        exc)
+            self._proc = None
+            self._read_errors()
+
+    def __enter__(self) -> PlotWorker:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
 
     def submit(self, job: PlotJob) -> None:
         """Hand ``job`` to the worker (or run it here if the worker is not running)."""
@@ -90,7 +115,11 @@ class PlotWorker:
                 return
             except OSError:                         # it died meanwhile: draw here instead
                 pass
-        self.close()
+        if proc is not None:
+            code = proc.poll()
+            self.close()
+            log.warning("the plot worker ended (status %s) before its job; the figures are "
+                        "drawn in process. Its output: %s", code, self._last_errors or "none")
         self._job = None
         run_plot_job(job.function, job.kwargs)
 
@@ -106,8 +135,8 @@ class PlotWorker:
             proc.kill()
             proc.wait()
             code = None
-        errors = self._read_errors()
         self._proc = None
+        errors = self._read_errors()
         if code != 0:
             what = "timed out" if code is None else f"exited with status {code}"
             raise RuntimeError(f"the plot worker {what} drawing {job.function}"
@@ -116,35 +145,40 @@ class PlotWorker:
             sys.stderr.write(errors)               # its warnings, as if drawn in process
 
     def close(self) -> None:
-        """Stop the worker without a job (idempotent): close its stdin and reap it."""
+        """Stop the worker now if it is still running (idempotent): a job not waited for is
+        abandoned (its figures are written atomically, so none is left half-written)."""
         proc, self._proc = self._proc, None
-        if proc is None:
-            return
-        try:
-            if proc.stdin is not None:
-                proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            proc.wait(timeout=WAIT_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        if proc is not None:
+            if proc.poll() is None:
+                proc.kill()
             proc.wait()
+            if proc.stdin is not None:
+                try:
+                    proc.stdin.close()
+                except OSError:
+                    pass
         self._read_errors()
 
+    _last_errors = ""
+
     def _read_errors(self) -> str:
+        """The worker's error output so far (once; also kept in ``_last_errors``)."""
         if self._errors is None:
             return ""
         self._errors.seek(0)
         text = self._errors.read().decode(errors="replace")[-ERROR_TAIL_CHARS:]
         self._errors.close()
         self._errors = None
+        self._last_errors = text
         return text
 
 
 def main() -> int:
-    """The worker: import the plotting stack, then run the one job read from stdin."""
+    """The worker: import the plotting stack and warm it up, then run the one job read from
+    stdin (none if stdin closes first)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(os, "nice"):
+        os.nice(WORKER_NICENESS)
     from . import plots
 
     plots.warm_up()                                  # (the work done ahead of the job)
@@ -154,7 +188,3 @@ def main() -> int:
     job = json.loads(line)
     run_plot_job(str(job["function"]), dict(job["kwargs"]))
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

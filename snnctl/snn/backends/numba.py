@@ -38,7 +38,6 @@ from .numba_kernels import (
     _decide_parallel,
     _release,
     _settle_release,
-    _stage,
     reach_steps,
 )
 
@@ -332,16 +331,21 @@ class NumbaBackend:
 
     def stage_reward(self, rule: RSTDPRule, reward: Any, active: Any,
                      terminal: Any | None, discount: Any) -> None:
-        V, pend, pdisc, has_pend, last, dop, elig, ws, ri, signs, bounds, td_k, rel_k = \
-            self._rule(rule)
-        B = V.shape[0]
+        # Holding a reward is three masked copies (NumPy on the rule's buffers: cheaper than
+        # a kernel call for a few rows); the rows whose episode ended settle at once.
+        b = buffers(rule)
+        pend = self._np(b["pending_reward"], torch.float32, "pending_reward")
+        has_pend = self._np(b["has_pending"], torch.bool, "has_pending")
+        B = pend.shape[0]
         act = _rows(active, np.bool_, B, "the rows that learn")
-        term = act if terminal is None else _rows(terminal, np.bool_, B, "terminal")
-        bad = _call(_stage, _rows(reward, np.float32, B, "reward"),
-                    _rows(discount, np.float32, B, "discount"), act, term, terminal is not None,
-                    pend, pdisc, has_pend, np.empty(B, dtype=np.bool_), _EMPTY_I64, V, last,
-                    td_k, np.empty(B, dtype=np.float32), dop, elig, ws, ri, signs, bounds, rel_k)
-        self._check(bad, rule)
+        np.copyto(pend, _rows(reward, np.float32, B, "reward"), where=act)
+        np.copyto(self._np(b["pending_discount"], torch.float32, "pending_discount"),
+                  _rows(discount, np.float32, B, "discount"), where=act)
+        has_pend |= act
+        if terminal is not None:
+            ended = _rows(terminal, np.bool_, B, "terminal") & has_pend
+            if ended.any():
+                self.settle(rule, ended, None)
 
     def release(self, rule: RSTDPRule, release: Any, rows: Any) -> None:
         _, _, _, _, _, dop, elig, ws, ri, signs, bounds, _, rel_k = self._rule(rule)

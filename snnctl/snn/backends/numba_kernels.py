@@ -38,15 +38,24 @@ def _touch_py(j, tick, mark, dirty, n_d):
 _touch = jit.inline(_touch_py)
 
 
+def _no_reach_py(n_neurons):
+    """The reach of a neuron whose spikes reach no reported neuron (more than any path)."""
+    return n_neurons + 1
+
+
+_no_reach = jit.inline(_no_reach_py)
+
+
 @jit.njit
 def reach_steps(ns, na, in0, noise0, pm0, f_ptr, f_post, p_ptr, p_post, active):
     """(ns, N) int64: for a decision in state s, the fewest steps from a spike of neuron j to a
     spike that the decision reports (N + 1: none). A decision reports the PM neurons' spikes
     and, through the eligibility, the spikes of the post-synaptic neurons of plastic synapses
     whose pre-synaptic neuron can spike in state s: one reachable from the state's input
-    neuron, its noise neurons or an ``active`` neuron (one updated whatever its input)."""
+    neuron, its noise neurons or an ``active`` neuron (one updated whatever its input).
+    Unreachable: ``_no_reach(N)``."""
     N = f_ptr.shape[0] - 1
-    out = np.full((ns, N), N + 1, dtype=np.int64)
+    out = np.full((ns, N), _no_reach(N), dtype=np.int64)
     can = np.zeros(N, dtype=np.bool_)
     stack = np.empty(N, dtype=np.int64)
     for s in range(ns):
@@ -113,7 +122,7 @@ def _decide_range(b0, b1, st, visits, pos_b, table, g_bias, f_ptr, f_post, f_w, 
     in0, noise0, pm0, has_floor = ints[5], ints[6], ints[7], ints[8] != 0
     n_post, window = ints[10], ints[11]
     decay, gain, v_rest, thr, v_reset, v_floor = lif[0], lif[1], lif[2], lif[3], lif[4], lif[5]
-    never = N + 1                             # more than any reach: nothing is left out
+    never = _no_reach(N)                      # >= every reach: nothing is left out
     g_pre, g_post, a_plus, a_minus, g_c = tp[0], tp[1], tp[2], tp[3], tp[4]
     S = elig.shape[1]
     zero32 = np.float32(0.0)
@@ -414,30 +423,6 @@ def _settle_release(rows, nxt, has_next, V, pend, pdisc, has_pend, last, td_k, t
         td[b] = err
     _release(rows, td, dop, elig, ws, rule_ints, signs, bounds, rel_k)
     return bad
-
-
-@jit.njit
-def _stage(r, disc, active, term, has_term, pend, pdisc, has_pend, rows, nxt, V, last, td_k, td,
-           dop, elig, ws, rule_ints, signs, bounds, rel_k):
-    """Hold the rewards of the ``active`` rows until the next state is known; settle at once
-    (V(s') = 0) the rows whose episode ended. Returns :func:`_settle_release`'s count."""
-    if active.shape[0] != r.shape[0] or (has_term and term.shape[0] != r.shape[0]) \
-            or pend.shape[0] != r.shape[0] or has_pend.shape[0] != r.shape[0] \
-            or disc.shape[0] != r.shape[0] or pdisc.shape[0] != r.shape[0]:
-        raise ValueError("the reward, its mask or terminal flags do not hold one row per "
-                         "network")
-    n = 0
-    for b in range(r.shape[0]):
-        if active[b]:
-            pend[b] = r[b]
-            pdisc[b] = disc[b]
-            has_pend[b] = True
-        rows[b] = has_term and term[b] and has_pend[b]
-        n += rows[b]
-    if n == 0:
-        return 0
-    return _settle_release(rows, nxt, False, V, pend, pdisc, has_pend, last, td_k, td, dop,
-                           elig, ws, rule_ints, signs, bounds, rel_k)
 
 
 @jit.njit
