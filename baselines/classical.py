@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from snnctl.controllers.base import as_batch
 from snnctl.envs import decision as dp
@@ -69,6 +68,8 @@ def discrete_axis_model(plant: PlantParams) -> tuple[np.ndarray, np.ndarray]:
     M = np.zeros((n + 1, n + 1))
     M[:n, :n] = F
     M[:n, n] = G
+    import scipy.linalg  # (here: the CLI's schemas import this module; scipy.linalg costs 0.1 s)
+
     E = scipy.linalg.expm(M * plant.control_period_s)
     return E[:n, :n], E[:n, n]
 
@@ -103,6 +104,8 @@ def dlqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: float) -> np.ndarr
     """
     Bc = np.asarray(B, dtype=FLOAT).reshape(-1, 1)
     Rm = np.array([[float(R)]])
+    import scipy.linalg
+
     P = scipy.linalg.solve_discrete_are(A, Bc, Q, Rm)
     K = np.linalg.solve(Rm + Bc.T @ P @ Bc, Bc.T @ P @ A)
     return K[0]

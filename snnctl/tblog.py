@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from torch.utils.tensorboard.summary import scalar
 
 RASTER_SCALE_PX = 4
 """Each spike of the raster image is drawn as a square of this many pixels."""
@@ -55,8 +56,21 @@ class RunLogger:
             if isinstance(backend, str):     # what controller.backend=auto resolved to
                 text += f"\n# the controller's backend: {backend}"
             self.writer.add_text("config", "```\n" + text + "\n```", 0)
-        if spec.tb_every and hasattr(controller, "record_raster"):
-            controller.record_raster = True       # the spike raster images
+        self._raster_of = controller if spec.tb_every and hasattr(controller,
+                                                                  "record_raster") else None
+        """The controller whose spike raster is logged (None: no raster)."""
+        self._raster_lead = max(1, int(getattr(controller, "decision_period_steps", 1)))
+        """Env steps between its decisions: the raster is recorded on that many steps
+        before each logging step (so the most recent decision is one)."""
+        self._arm_raster(purge_step or 0)
+
+    def _arm_raster(self, step: int) -> None:
+        """Record the decisions of the step after ``step`` if a raster is logged within
+        ``_raster_lead`` steps (recording every decision costs ~13 us each)."""
+        if self._raster_of is not None:
+            left = (step + 1) % self.spec.tb_every
+            self._raster_of.record_raster = left == 0 or left > self.spec.tb_every \
+                - self._raster_lead
 
     def log_step(self, step: int, row: Mapping[str, Any], summary: Mapping[str, float],
                  controller: Any) -> None:
@@ -64,9 +78,12 @@ class RunLogger:
         decision latency; every ``tb_every`` steps the controller's weights and raster."""
         spec, w = self.spec, self.writer
         if spec.tb_scalar_every and step % spec.tb_scalar_every == 0:
+            # One event holding every scalar of the step (TensorBoard reads each tag as its
+            # own curve): a sixth of the cost of one add_scalar per value.
+            merged = scalar("decision_us", row["decision_us"])
             for name, value in summary.items():
-                w.add_scalar(name, value, step)
-            w.add_scalar("decision_us", row["decision_us"], step)
+                merged.value.extend(scalar(name, value).value)
+            w._get_file_writer().add_summary(merged, step)   # (add_scalar's own writer)
         if spec.tb_every and step % spec.tb_every == 0:
             weights = getattr(controller, "weights", None)
             if callable(weights):
@@ -75,6 +92,7 @@ class RunLogger:
             raster = getattr(controller, "last_raster", None)
             if callable(raster):
                 w.add_image("spike_raster", raster_image(raster()), step, dataformats="CHW")
+        self._arm_raster(step)
 
     def log_final(self, metrics: Mapping[str, Any]) -> None:
         step = int(metrics.get("steps", 0) or 0)

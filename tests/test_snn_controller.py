@@ -128,3 +128,40 @@ def test_closed_loop_reaches_the_target():
     assert reached is not None or time_to_target_s(np.array(inside), np.array(t), 1.0,
                                                    50.0) is not None
     print("seed 0 held the target by step", reached)
+
+
+@pytest.mark.parametrize("task", ["paper", "robust"])
+def test_tensorboard_raster_is_the_latest_decision_though_few_are_recorded(task, tmp_path):
+    """The run logger has the controller record spikes only on the steps just before a raster
+    is logged (the controller's decision period), and the raster it logs is the one that
+    recording every decision would give."""
+    from snnctl.cli import preset
+    from snnctl.spec import RunSpec
+    from snnctl.tblog import RunLogger
+
+    decision = preset("task", task)
+    env = BallOnPlateVectorEnv(num_envs=1, decision=decision)
+    every = BDMSNNController(env.params, decision, BDMSNNConfig(), seed=3)
+    lazy = BDMSNNController(env.params, decision, BDMSNNConfig(), seed=3)
+    for c in (every, lazy):
+        c.reset(1, seed=3)
+    every.record_raster = True
+    spec = RunSpec(steps=1100, tb_every=100, tb_scalar_every=0, progress="none")
+    log = RunLogger(tmp_path / "tb", spec, controller=lazy)
+    obs, info = env.reset(seed=3)
+    recorded = 0
+    for step in range(1, spec.steps + 1):
+        recorded += lazy.record_raster
+        a = every.predict(obs)
+        np.testing.assert_array_equal(a, lazy.predict(obs))
+        obs, r, term, _, info = env.step(a)
+        for c in (every, lazy):
+            c.observe(info["axis_reward"], info, term)
+        log.log_step(step, {"decision_us": 0.0}, {}, lazy)
+        if step % spec.tb_every == 0:
+            want, got = every.last_raster(), lazy.last_raster()
+            assert want.keys() == got.keys()
+            for name in want:
+                np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+    log.close()
+    assert recorded == (spec.steps // spec.tb_every) * lazy.decision_period_steps

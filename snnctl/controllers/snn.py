@@ -172,6 +172,11 @@ class BDMSNNController:
         """(B, N) discrete state of each network for observations (B, ...)."""
         return self.task.encode(obs)[0]
 
+    @property
+    def decision_period_steps(self) -> int:
+        """Env steps between two decisions (the task's hold)."""
+        return int(self.task.hold_steps)
+
     @no_grad
     def predict(self, obs: np.ndarray) -> np.ndarray:
         """The env's actions for observations (B, ...) (plate: (B, 2) in [-1, 1])."""
