@@ -271,12 +271,12 @@ class NumbaBackend:
             _call(_decide_parallel, threads * PARALLEL_CHUNKS_PER_THREAD, *args)
         else:
             _call(_decide, *args)
-        out_t = torch.from_numpy(out)
         rast = None
         if record:
             rast = torch.from_numpy(raster).transpose(0, 1)[:int(steps.max())]
-        return Decision(action=out_t[0], steps=out_t[1], silent=torch.from_numpy(silent),
-                        state=state, pm_spikes=torch.from_numpy(pm), raster=rast)
+        return Decision(action=torch.from_numpy(action), steps=torch.from_numpy(steps),
+                        silent=torch.from_numpy(silent), state=state,
+                        pm_spikes=torch.from_numpy(pm), raster=rast)
 
     def _trace_consts(self, traces: Traces, T: int) -> tuple[np.ndarray, np.ndarray]:
         key = (traces.params, T)
