@@ -100,8 +100,8 @@ class BDMSNNController:
         self.network.explore = config.learn
         self.rule = make_rule(self.network, config)
         self.record_raster = False
-        """Keep every neuron's spikes of each decision (for :meth:`last_raster`; TensorBoard
-        turns it on at one plate)."""
+        """Keep every neuron's spikes of each decision (for :meth:`last_raster`; the run's
+        TensorBoard logger turns it on for the decision period before each raster it logs)."""
         self._last: Decision | None = None
         self._raster: Decision | None = None
         self._new_episodes(None)
