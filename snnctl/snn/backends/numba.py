@@ -140,7 +140,12 @@ def _graph(net: BDMSNN) -> _Graph:
     pm0 = net.slices[READOUT_POPULATION].start
     p_post = np.asarray(cols[1], dtype=np.int64)
     f_post = post.numpy().astype(np.int64)
-    reach = _call(reach_steps, net.ns, na, in0, noise0, pm0, f_ptr, f_post, p_ptr, p_post,
+    # every synapse, fixed then plastic, by pre-synaptic neuron (only its targets matter here)
+    pres = np.concatenate([pre.numpy().astype(np.int64), np.asarray(cols[0], dtype=np.int64)])
+    a_ptr = np.zeros(N + 1, dtype=np.int64)
+    np.cumsum(np.bincount(pres, minlength=N), out=a_ptr[1:])
+    a_post = np.concatenate([f_post, p_post])[np.argsort(pres, kind="stable")]
+    reach = _call(reach_steps, net.ns, na, in0, noise0, pm0, a_ptr, a_post, p_ptr, p_post,
                   active)
     ints = np.array([net.ns, na, net.horizon, c.feedback_steps, c.readout == "count",
                      in0, noise0, pm0, has_floor, skip, len(posts),

@@ -47,14 +47,15 @@ _no_reach = jit.inline(_no_reach_py)
 
 
 @jit.njit
-def reach_steps(ns, na, in0, noise0, pm0, f_ptr, f_post, p_ptr, p_post, active):
+def reach_steps(ns, na, in0, noise0, pm0, ptr, post, plastic_ptr, plastic_post, active):
     """(ns, N) int64: for a decision in state s, the fewest steps from a spike of neuron j to a
     spike that the decision reports (N + 1: none). A decision reports the PM neurons' spikes
     and, through the eligibility, the spikes of the post-synaptic neurons of plastic synapses
     whose pre-synaptic neuron can spike in state s: one reachable from the state's input
     neuron, its noise neurons or an ``active`` neuron (one updated whatever its input).
-    Unreachable: ``_no_reach(N)``."""
-    N = f_ptr.shape[0] - 1
+    ``ptr``/``post``: every synapse (fixed and plastic) by pre-synaptic neuron;
+    ``plastic_ptr``/``plastic_post``: the plastic ones. Unreachable: ``_no_reach(N)``."""
+    N = ptr.shape[0] - 1
     out = np.full((ns, N), _no_reach(N), dtype=np.int64)
     can = np.zeros(N, dtype=np.bool_)
     stack = np.empty(N, dtype=np.int64)
@@ -69,34 +70,25 @@ def reach_steps(ns, na, in0, noise0, pm0, f_ptr, f_post, p_ptr, p_post, active):
         while n > 0:                              # everything those can make spike
             n -= 1
             i = stack[n]
-            for e in range(f_ptr[i], f_ptr[i + 1]):
-                if not can[f_post[e]]:
-                    can[f_post[e]] = True
-                    stack[n] = f_post[e]
-                    n += 1
-            for e in range(p_ptr[i], p_ptr[i + 1]):
-                if not can[p_post[e]]:
-                    can[p_post[e]] = True
-                    stack[n] = p_post[e]
+            for e in range(ptr[i], ptr[i + 1]):
+                if not can[post[e]]:
+                    can[post[e]] = True
+                    stack[n] = post[e]
                     n += 1
         d = out[s]
         for a in range(na):
             d[pm0 + a] = 0
         for i in range(N):
             if can[i]:
-                for e in range(p_ptr[i], p_ptr[i + 1]):
-                    d[p_post[e]] = 0
+                for e in range(plastic_ptr[i], plastic_ptr[i + 1]):
+                    d[plastic_post[e]] = 0
         changed = True
         while changed:                            # d[i] = 1 + min of d over i's targets
             changed = False
             for i in range(N):
-                for e in range(f_ptr[i], f_ptr[i + 1]):
-                    if d[f_post[e]] + 1 < d[i]:
-                        d[i] = d[f_post[e]] + 1
-                        changed = True
-                for e in range(p_ptr[i], p_ptr[i + 1]):
-                    if d[p_post[e]] + 1 < d[i]:
-                        d[i] = d[p_post[e]] + 1
+                for e in range(ptr[i], ptr[i + 1]):
+                    if d[post[e]] + 1 < d[i]:
+                        d[i] = d[post[e]] + 1
                         changed = True
     return out
 
