@@ -328,10 +328,10 @@ def run(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
 
 def _plot_worker(spec: RunSpec) -> PlotWorker | None:
     """The run's plot worker, started before the controller and env are built (so that it has
-    imported the plotting stack by the end of a short run). None without ``spec.plots``, and
-    for a real plate (``mode="serial"``: no second process competes with its real-time loop;
-    its figures are drawn in process once the plate is done)."""
-    return PlotWorker() if spec.plots and spec.mode != "serial" else None
+    imported the plotting stack by the end of a short run); None without ``spec.plots``. A
+    real plate's (``mode="serial"``) starts no process: nothing competes with its real-time
+    loop, and its figures are drawn in process once the plate is done."""
+    return PlotWorker(start=spec.mode != "serial") if spec.plots else None
 
 
 def _ppo_training_run(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
@@ -561,14 +561,14 @@ class _Loop:
 
     def _write_outputs(self, completed: bool, tb) -> dict[str, Any]:
         """trajectory.csv, metrics.json, TensorBoard's final scalars and (a completed run
-        with ``spec.plots``) the figures, drawn by the worker while the metrics are computed
-        (in process without one)."""
+        with a plot worker) the figures, drawn by the worker while the metrics are
+        computed."""
         spec = self.spec
         traj = self.rec.arrays()
         write_trajectory_csv(self.run_dir / TRAJECTORY_FILE, traj, self.plant.columns)
-        job = self.plant.plot_job(self.run_dir, spec) if spec.plots and completed else None
-        worker = self.plots
-        if job is not None and worker is not None and not job.needs_metrics:
+        worker = self.plots if completed else None
+        job = self.plant.plot_job(self.run_dir, spec) if worker is not None else None
+        if worker is not None and job is not None and not job.needs_metrics:
             worker.submit(job)
         from .training import run_meta
 
@@ -591,9 +591,7 @@ class _Loop:
                        "params": spec.metrics.to_dict()}
         write_metrics_json(self.run_dir / METRICS_FILE, metrics, self.plant.metric_keys)
         tb.log_final(metrics)
-        if job is not None and worker is None:
-            run_plot_job(job.function, job.kwargs)
-        elif job is not None and worker is not None:
+        if worker is not None and job is not None:
             if job.needs_metrics:
                 worker.submit(job)
             worker.wait()

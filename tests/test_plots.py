@@ -136,6 +136,12 @@ def test_without_a_worker_the_job_runs_in_process_and_a_closed_worker_exits(tmp_
     worker.submit(PlotJob("plot_run", {"run_dir": str(run)}, needs_metrics=False))
     worker.wait()
     assert len(list((run / "plots").glob("*.png"))) == 5    # (the five FIGURE_FILES)
+    serial = _plate_run_folder(tmp_path, "serial")
+    unstarted = PlotWorker(start=False)             # a real plate's: no process, drawn here
+    assert unstarted._proc is None
+    unstarted.submit(PlotJob("plot_run", {"run_dir": str(serial)}, needs_metrics=False))
+    unstarted.wait()
+    assert len(list((serial / "plots").glob("*.png"))) == 5
     with pytest.raises(ValueError, match="'plot_everything' is unknown; allowed"):
         run_plot_job("plot_everything", {})
 
@@ -150,8 +156,8 @@ def test_a_run_that_fails_stops_its_plot_worker(tmp_path, monkeypatch):
     started = []
 
     class Recorded(runner.PlotWorker):
-        def __init__(self):
-            super().__init__()
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
             started.append(self._proc)
 
     def no_env(spec, run_dir):

@@ -72,12 +72,15 @@ def run_plot_job(function: str, kwargs: dict[str, Any]) -> None:
 
 
 class PlotWorker:
-    """The worker process of one run (see the module docstring)."""
+    """The worker process of one run (see the module docstring); ``start=False``: no process,
+    the job runs in process when it is submitted."""
 
-    def __init__(self) -> None:
+    def __init__(self, start: bool = True) -> None:
         self._errors: IO[bytes] | None = None
         self._proc: subprocess.Popen[bytes] | None = None
         self._job: PlotJob | None = None
+        if not start:
+            return
         env = dict(os.environ)
         env.update({name: "1" for name in SINGLE_THREAD_VARS})
         root = str(Path(__file__).resolve().parents[2])
