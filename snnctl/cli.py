@@ -247,11 +247,13 @@ def _typed(group: str, cls: type, values: dict[str, Any]) -> Any:
 def preset(group: str, name: str) -> Any:
     """The typed object of the config ``conf/<group>/<name>.yaml`` (its own values over the
     group's dataclass defaults; interpolations of other groups are left to their defaults):
-    what ``<group>=<name>`` gives on the command line, for benchmarks and tests."""
+    what ``<group>=<name>`` gives on the command line, for benchmarks and tests. For the
+    ``controller`` group: the config dataclass of the controller it names (``name``)."""
     from omegaconf import OmegaConf
 
-    if group not in NODES:
-        raise ValueError(f"group={group!r} has no dataclass schema; allowed: {sorted(NODES)}")
+    if group not in NODES and group != "controller":
+        raise ValueError(f"group={group!r} has no dataclass schema; allowed: "
+                         f"{sorted([*NODES, 'controller'])}")
     path = CONF_DIR / group / f"{name}.yaml"
     if not path.is_file():
         raise ValueError(f"{group}={name!r} is unknown; allowed: "
@@ -266,6 +268,13 @@ def preset(group: str, name: str) -> Any:
         return _typed(group, cls, values)
     values = {k: v for k, v in values.items()
               if not (isinstance(v, str) and v.startswith("${"))}
+    if group == "controller":
+        ctrl = values.pop("name", None)
+        where = CONTROLLERS.get(ctrl) if isinstance(ctrl, str) else None
+        if where is None:
+            raise ValueError(f"{path}: controller {ctrl!r} has no config dataclass; those "
+                             f"with one: {sorted(k for k, v in CONTROLLERS.items() if v)}")
+        return _typed(f"controller ({ctrl})", _load(*where), values)
     module, cls_name, _ = NODES[group]
     return _typed(group, _load(module, cls_name), values)
 

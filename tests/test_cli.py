@@ -231,3 +231,15 @@ def test_sweep_2x2_writes_four_complete_folders(tmp_path, launcher):
         assert m["completed"] is True
         seen.add((m["seed"], m["controller"]))
     assert seen == {(0, "pd"), (1, "pd"), (0, "lqr"), (1, "lqr")}
+
+
+def test_preset_of_a_controller_is_its_config_dataclass_with_the_files_values():
+    from snnctl.cli import preset
+    from snnctl.snn import BDMSNNConfig
+
+    cfg = preset("controller", "bdm_snn_cartpole")
+    assert isinstance(cfg, BDMSNNConfig)
+    assert (cfg.tau_elig_steps, cfg.learning_rate, cfg.explore_std) == (50.0, 0.25, 0.15)
+    assert preset("controller", "bdm_snn") == BDMSNNConfig()
+    with pytest.raises(ValueError, match="'ppo' has no config dataclass.*'bdm_snn'"):
+        preset("controller", "ppo")

@@ -8,11 +8,10 @@ import json
 
 import numpy as np
 import pytest
-import yaml
 from test_runner import _Interrupter
 
 from snnctl import runner
-from snnctl.cli import CONF_DIR
+from snnctl.cli import preset
 from snnctl.envs import BallOnPlateVectorEnv, DecisionParams, PlantParams
 from snnctl.evaluation.runfiles import CARTPOLE_COLUMNS, read_trajectory_csv
 from snnctl.plants import episode_ends
@@ -77,19 +76,13 @@ def test_cartpole_runs_in_the_runner_with_its_metrics_and_figure(tmp_path):
     assert saved["episode_returns"] == m["episode_returns"]
 
 
-def _shipped_cartpole_config() -> BDMSNNConfig:
-    """The constants of ``controller=bdm_snn_cartpole`` (what ``+experiment=cartpole`` runs)."""
-    values = yaml.safe_load((CONF_DIR / "controller" / "bdm_snn_cartpole.yaml").read_text())
-    return BDMSNNConfig(**{k: v for k, v in values.items() if k not in ("defaults", "name")})
-
-
 def test_the_bdm_snn_learns_to_balance_the_cartpole(tmp_path):
     # Online from fresh weights with the shipped constants, no teacher: pushes at random keep
     # the pole up for about 22 steps; within 150 episodes the network must hold it for
     # several times that (seeds 3/4/5: the last 50 episodes average 211/299/134 steps; with
     # learning_rate 0, 20).
-    spec = _cartpole_spec(controller_config=_shipped_cartpole_config(), episodes=150,
-                          steps=75000, checkpoint_every=0, plots=False)
+    spec = _cartpole_spec(controller_config=preset("controller", "bdm_snn_cartpole"),
+                          episodes=150, steps=75000, checkpoint_every=0, plots=False)
     r = np.asarray(runner.run(spec, tmp_path / "learn")["episode_returns"], dtype=float)
     assert len(r) == 150
     first, last = r[:25].mean(), r[-50:].mean()
