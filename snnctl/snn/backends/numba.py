@@ -260,8 +260,7 @@ class NumbaBackend:
             carry = False
         raster = (np.zeros((B, T, net.n_neurons), dtype=np.bool_) if record
                   else _EMPTY_BOOL_3D)
-        out = np.empty((3, B), dtype=np.int64)          # action, steps, silent
-        action, steps = out[0], out[1]
+        action, steps = np.empty((2, B), dtype=np.int64)      # (one allocation)
         silent = np.empty(B, dtype=np.bool_)
         pm = np.empty((B, na), dtype=np.int64)
         args = (state.numpy(), self._np(bufs["visits"], torch.float32, "visits"),
