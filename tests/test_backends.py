@@ -75,6 +75,19 @@ def test_decisions_and_learning_equal_the_reference(backend, ns, na, cfg):
     _decide_and_learn(pairs, ns, 3, 60, seed=ns * 10 + na)
 
 
+@pytest.mark.parametrize("ns,na", [(9, 2), (20, 3)])
+@pytest.mark.parametrize("cfg", RULES, ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items())
+                         or "default")
+def test_many_networks_in_one_state_side_by_side_equal_the_reference(ns, na, cfg, monkeypatch):
+    """The numba kernel runs the networks of one state on lanes in lock-step, a finished
+    lane taking the state's next network: with 8 lanes and ~40 networks per state (states
+    drawn from three), every lane is refilled several times, next to lanes at other steps."""
+    monkeypatch.setattr(numba_backend, "LANES", 8)
+    B = 120
+    pairs = _nets("numba", ns, na, B, **cfg)
+    _decide_and_learn(pairs, 3, B, 10, seed=ns + na)
+
+
 @pytest.mark.parametrize("backend", FAST)
 def test_parallel_kernel_equals_one_thread(backend):
     B = numba_backend.PARALLEL_MIN_BATCH + 88

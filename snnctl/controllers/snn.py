@@ -180,14 +180,15 @@ class BDMSNNController:
     @no_grad
     def predict(self, obs: np.ndarray) -> np.ndarray:
         """The env's actions for observations (B, ...) (plate: (B, 2) in [-1, 1])."""
-        n_obs = np.shape(obs)[0] if np.ndim(obs) > 1 else 1
+        shape = np.shape(obs)
+        n_obs = shape[0] if len(shape) > 1 else 1
         if n_obs != self.n_plates:
             raise ValueError(f"got {n_obs} observations for {self.n_plates} plates; "
                              f"call reset(batch={n_obs}) first")
         states, phi = self.task.encode(obs)
         if phi is not None:
             phi = phi.reshape(-1)
-            if self._wait.any():
+            if np.count_nonzero(self._wait):      # (cheaper than .any() when small)
                 f = self.task.shaped_reward(self._phi.reshape(-1, self.n_networks),
                                             phi.reshape(-1, self.n_networks),
                                             self.config.td_discount).reshape(-1)
@@ -205,7 +206,7 @@ class BDMSNNController:
     def _decide(self, states: np.ndarray) -> None:
         """Deliver the finished hold's reward (before the decision: its TD error needs the
         new state), then decide for every network."""
-        if self._decided and self.config.learn and self._credit.any():
+        if self._decided and self.config.learn and np.count_nonzero(self._credit):
             self.rule.reward(self._acc, self._credit, discount=self._weight(self._i))
         out = self.network(torch.from_numpy(states.reshape(-1)), record=self.record_raster)
         self._last = out
@@ -232,7 +233,7 @@ class BDMSNNController:
                              self.config.td_discount)
         if r.shape != (self.n_plates, N):
             raise ValueError(f"the reward has shape {r.shape}; expected ({self.n_plates}, {N})")
-        if not np.isfinite(r).all():
+        if np.count_nonzero(np.isfinite(r)) != r.size:
             raise ValueError("the reward must be finite")
         term_rows = np.repeat(term, N)
         t_s = None if info is None else info.get("t_s")
@@ -248,7 +249,7 @@ class BDMSNNController:
         else:
             self._acc += w * r.reshape(-1)
         self._i += 1
-        if term.any():
+        if np.count_nonzero(term):
             if self.config.learn:
                 self.rule.reward(self._acc, self._credit & term_rows, terminal=term_rows)
             self.rule.reset_state(torch.from_numpy(term_rows))

@@ -41,6 +41,7 @@ from its own position (``noise_pos``: start drawn from the network's seed, advan
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -60,6 +61,8 @@ from .typed import ModuleMap, buffers
 Seeds = Sequence[int] | np.ndarray | torch.Tensor
 """(B,) integer seeds of B networks: a sequence, an array or a tensor."""
 
+_VERSION = operator.attrgetter("_version")
+"""A tensor's version counter (grows with every in-place change)."""
 SMALL_BATCH = 64
 """Up to this many networks, input states are range-checked in Python (a reduction costs
 more at that size)."""
@@ -162,10 +165,14 @@ class Decision(NamedTuple):
 class Traces(NamedTuple):
     """A rule's request to a decision: integrate the plastic synapses' STDP into
     ``eligibility`` (B, S) in place, by ``params`` (:mod:`snnctl.snn.plasticity`); synapses
-    numbered projection by projection (``BDMSNN.synapse_offsets``)."""
+    numbered projection by projection (``BDMSNN.synapse_offsets``). With ``settle``, first
+    settle that rule's pending TD rewards with this decision's states as their s' (the
+    backend's ``settle(rule, rule.has_pending, state)``, done in the same call)."""
 
     params: TraceParams
     eligibility: torch.Tensor
+    settle: Any = None
+    """The rule (an :class:`~snnctl.snn.rstdp.RSTDPRule`) whose pending rewards to settle."""
 
 
 class BDMSNN(nn.Module):
@@ -316,7 +323,7 @@ class BDMSNN(nn.Module):
                                                            buffers(p)["mask"])]
             watch = (gens, ts + [buffers(self)["bias"]])
             self.__dict__["_watch"] = watch
-        return gens + (sum([t._version for t in watch[1]]),)
+        return gens + (sum(map(_VERSION, watch[1])),)
 
     def fixed_weights(self) -> torch.Tensor:
         """(N, N) signed weights [pre, post] of every fixed projection (cached)."""
@@ -376,7 +383,7 @@ class BDMSNN(nn.Module):
             lo, hi = (int(x) for x in torch.aminmax(st))
         if lo < 0 or hi >= self.ns:
             raise ValueError(f"state values must be in [0, {self.ns}); got min {lo}, max {hi}")
-        self._checked = (st, st._version)
+        self.__dict__["_checked"] = (st, st._version)   # (not Module.__setattr__: a hot path)
         return st
 
     @no_grad

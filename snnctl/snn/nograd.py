@@ -2,8 +2,8 @@
 
 ``torch.no_grad()`` as a decorator builds and enters a context object on every call (several
 microseconds); a decision of one plate goes through five such calls. This one checks
-``torch.is_grad_enabled()`` and enters no-grad mode only when it is on, so the decorated code
-always runs with grad mode off, as under ``torch.no_grad()``.
+``torch.is_grad_enabled()`` and switches grad mode off (and back on afterwards) only when it
+is on, so the decorated code always runs with grad mode off, as under ``torch.no_grad()``.
 """
 
 from __future__ import annotations
@@ -23,8 +23,11 @@ def no_grad(fn: F) -> F:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         if torch.is_grad_enabled():
-            with torch.no_grad():
+            torch.set_grad_enabled(False)   # (a call, not a context object: half the cost)
+            try:
                 return fn(*args, **kwargs)
+            finally:
+                torch.set_grad_enabled(True)
         return fn(*args, **kwargs)
 
     return cast(F, wrapper)         # the same signature as fn's

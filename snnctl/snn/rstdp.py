@@ -151,8 +151,9 @@ class RSTDPRule(nn.Module):
     def _traces(self) -> Traces:
         self.constants()
         cached = self.__dict__["_constants"][2]
-        if cached.eligibility is not self.elig:         # resized or loaded: a new tensor
-            cached = cached._replace(eligibility=self.elig)
+        settle = self if self.settles_td else None
+        if cached.eligibility is not self.elig or cached.settle is not settle:
+            cached = cached._replace(eligibility=self.elig, settle=settle)   # (resized, loaded)
             self.__dict__["_constants"] = self.__dict__["_constants"][:2] + (cached,)
         return cached
 
@@ -180,9 +181,8 @@ class RSTDPRule(nn.Module):
             raise ValueError(f"the rule holds {bufs['elig'].shape[0]} networks, the "
                              f"network {state.shape[0]}: call rule.resize({state.shape[0]}) "
                              f"after network.resize")
-        if self.settles_td:
-            # The state of this decision is the s' of the pending rewards' decisions.
-            module.backend.settle(self, bufs["has_pending"], state)
+        # With a TD critic, this decision's state is the s' of the pending rewards' decisions:
+        # the backend settles them before it decides (_traces() asks for it).
         kwargs["traces"] = self._traces()
         return (state,), kwargs
 
@@ -208,7 +208,7 @@ class RSTDPRule(nn.Module):
         bufs = buffers(self)
         d = bufs["dopamine"]
         B = d.shape[0]
-        cpu = d.device.type == "cpu"
+        cpu = d.is_cpu
 
         def rows(x: Any, dtype: torch.dtype, what: str) -> Any:
             a: np.ndarray | torch.Tensor
@@ -238,11 +238,11 @@ class RSTDPRule(nn.Module):
         B = d.shape[0]
         if discount is None:
             discount = self.config.td_discount
-        if np.ndim(discount) == 0:
+        if isinstance(discount, float) or np.ndim(discount) == 0:
             g = float(discount)
             if not 0 <= g <= 1:
                 raise ValueError(f"discount={g!r} must be in [0, 1]")
-            key = (B, g, d.device)
+            key = (B, g, d.dtype, "cpu" if d.is_cpu else d.device)
             cached = self.__dict__.get("_disc")
             if cached is None or cached[0] != key:
                 arr = (np.full(B, g, dtype=_NUMPY_DTYPES[d.dtype]) if d.device.type == "cpu"

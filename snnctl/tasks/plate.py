@@ -80,7 +80,7 @@ class PlateTask:
         if self.n_networks < AXES:                     # a ball-and-beam: y is not driven
             tilt = np.concatenate([tilt, np.zeros((tilt.shape[0], AXES - tilt.shape[1]))], 1)
         cmd = np.minimum(np.maximum(tilt / self.plant.max_tilt_rad, -1.0), 1.0)
-        if not active.all():
+        if np.count_nonzero(active) != active.size:
             cmd = np.where(active[:, None], cmd, 0.0)
         if self.decision.predict_delay:
             self.commands = command_model_step(self.commands, cmd * self.plant.max_tilt_rad,

@@ -48,7 +48,8 @@ class Backend(Protocol):
     def decide(self, net: BDMSNN, state: torch.Tensor, explore: bool,
                traces: Traces | None, record: bool) -> Decision:
         """One decision of every network for its validated (B,) int64 ``state``; updates the
-        visits and noise positions, and ``traces.eligibility`` when given."""
+        visits and noise positions, and ``traces.eligibility`` when given. With
+        ``traces.settle``, first ``settle(traces.settle, its has_pending, state)``."""
         ...
 
     def settle(self, rule: RSTDPRule, rows: torch.Tensor,

@@ -1,24 +1,27 @@
 """The ``numba`` backend: the BDM-SNN's decisions and its rule's bookkeeping as compiled kernels.
 
-CPU, float32. Each network runs its own decision until it is over (no network waits for the
-batch); batches of at least ``PARALLEL_MIN_BATCH`` networks are split over
-``torch.get_num_threads()`` threads (the networks are independent, so the split changes no
-number). The kernels perform the reference's floating-point operations in the same order and
+CPU, float32. The networks of a call are grouped by input state and each state's networks
+run side by side on ``LANES`` lanes (:mod:`.numba_lanes`); a lane whose decision is over takes
+the state's next network, so no network waits for another. Batches of at least
+``PARALLEL_MIN_BATCH`` networks are split into one contiguous part per thread
+(``torch.get_num_threads()``; the networks are independent, so the split changes no number).
+The kernels perform the reference's floating-point operations in the same order and
 precision (the currents of :mod:`snnctl.snn.bdm`, the LIF step of :mod:`snnctl.snn.lif`, the
 functions of :mod:`snnctl.snn.plasticity` compiled from the same Python source), so spikes,
 decisions, visits, noise positions, traces, weights and critic equal the reference's.
 
-What makes it fast is what a decision does not touch: a neuron at rest with no input is
-skipped (it stays at rest), synaptic input is propagated from the neurons that spiked only
-(sparse rows of the connectivity), the STDP is evaluated for the synapses of pre-synaptic
-neurons that have spiked in this decision only (the others' traces are zero), and, unless the
-spikes are recorded, a neuron is left out once its spikes can no longer reach a reported
-neuron (PM, or a plastic synapse's post-synaptic neuron of the state) before the decision
-ends (``_Graph.reach``: on the last step only those neurons run). Kernels get
-NumPy views of the network's tensors on every call and keep nothing between calls but the
-network's structure (rebuilt whenever a fixed weight or the bias changes).
+What makes it fast: the bookkeeping of a step (which neurons to update, where spikes go) is
+done once for all lanes and the arithmetic runs over rows of lanes; a neuron at rest with no
+input in every lane is skipped (it stays at rest); synaptic input is propagated from the
+neurons that spiked only (sparse rows of the connectivity); the STDP is evaluated for the
+plastic synapses whose pre-synaptic neuron can spike in the state; and, unless the spikes are
+recorded, a neuron is left out in a lane once its spikes can no longer reach a reported
+neuron (PM, or a plastic synapse's post-synaptic neuron of the state) before that lane's
+decision ends (``_Graph.reach``). A rule with a TD critic has its pending rewards settled in
+the same kernel call as the decision (``Traces.settle``). Kernels get NumPy views of the
+network's tensors on every call and keep nothing between calls but the network's structure
+(rebuilt whenever a fixed weight or the bias changes).
 """
-
 from __future__ import annotations
 
 import math
@@ -34,12 +37,11 @@ from ..bdm import INPUT_POPULATION, NOISE_POPULATION, READOUT_POPULATION, Decisi
 from ..noise import noise_table
 from ..typed import buffers
 from .numba_kernels import (
-    _decide,
-    _decide_parallel,
     _release,
     _settle_release,
     reach_steps,
 )
+from .numba_lanes import decide, decide_parallel
 
 if TYPE_CHECKING:
     from ..bdm import BDMSNN
@@ -47,13 +49,19 @@ if TYPE_CHECKING:
 
 PARALLEL_MIN_BATCH = 512
 """From this many networks on, a decision runs on several threads."""
-PARALLEL_CHUNKS_PER_THREAD = 4
-"""Work items per thread of a parallel decision (balances networks of different lengths)."""
+LANES = 64
+"""Networks of one state a decision kernel runs side by side (:mod:`.numba_lanes`): each
+finished network's lane takes the next network of that state, so a long decision does not
+hold the others up."""
 
 _ANNOUNCED: set[Callable[..., Any]] = set()
 _EMPTY_F32_2D = np.zeros((0, 0), dtype=np.float32)
 _EMPTY_BOOL_3D = np.zeros((1, 1, 1), dtype=np.bool_)
 _EMPTY_I64 = np.zeros(0, dtype=np.int64)
+_F32, _I64 = np.zeros(0, dtype=np.float32), np.zeros((0, 2), dtype=np.int64)
+_NO_RULE = (np.zeros((0, 0), dtype=np.float32), _F32, _F32, np.zeros(0, dtype=np.bool_),
+            _EMPTY_I64, _F32, _I64, _F32, np.zeros((0, 2), dtype=np.float32), _F32, _F32)
+"""The kernels' ``rule`` tuple of a decision that settles nothing (the types of a rule's)."""
 
 
 def unavailable(net: BDMSNN) -> str | None:
@@ -94,6 +102,8 @@ class _Graph(NamedTuple):
     """Neurons updated on every step whatever their input: those with a bias current (every
     neuron when a neuron at rest without input could still change: v_rest != 0, a negative
     threshold or a positive floor)."""
+    can: np.ndarray
+    """(ns, N) bool: neuron j can spike in a decision in state s."""
     reach: np.ndarray
     """(ns, N) steps from a spike of each neuron to a spike the decision in each state
     reports (:func:`~.numba_kernels.reach_steps`): a decision leaves out the neurons that can
@@ -145,7 +155,7 @@ def _graph(net: BDMSNN) -> _Graph:
     a_ptr = np.zeros(N + 1, dtype=np.int64)
     np.cumsum(np.bincount(pres, minlength=N), out=a_ptr[1:])
     a_post = np.concatenate([f_post, p_post])[np.argsort(pres, kind="stable")]
-    reach = _call(reach_steps, net.ns, na, in0, noise0, pm0, a_ptr, a_post, p_ptr, p_post,
+    reach, can = _call(reach_steps, net.ns, na, in0, noise0, pm0, a_ptr, a_post, p_ptr, p_post,
                   active)
     ints = np.array([net.ns, na, net.horizon, c.feedback_steps, c.readout == "count",
                      in0, noise0, pm0, has_floor, skip, len(posts),
@@ -157,7 +167,7 @@ def _graph(net: BDMSNN) -> _Graph:
         p_sign=np.asarray(cols[2], dtype=np.float64),
         p_proj=np.asarray(cols[3], dtype=np.int64), p_k=np.asarray(cols[4], dtype=np.int64),
         p_e=np.asarray(cols[5], dtype=np.int64), post_slot=post_slot, always=always,
-        reach=reach, ints=ints,
+        reach=reach, can=can, ints=ints,
         lif=np.array([lif.decay, lif.gain, lif.v_rest, lif.threshold, lif.v_reset,
                       lif.v_floor if has_floor else 0.0], dtype=np.float32))
 
@@ -235,8 +245,8 @@ class NumbaBackend:
             g = _graph(net)
             self._graph, self._key = g, key
             self._graph_args = (g.bias, g.f_ptr, g.f_post, g.f_w, g.p_ptr, g.p_post, g.p_sign,
-                                g.p_proj, g.p_k, g.p_e, g.post_slot, g.always, g.reach, g.ints,
-                                g.lif)
+                                g.p_proj, g.p_k, g.p_e, g.post_slot, g.always, g.reach, g.can,
+                                g.ints, g.lif)
 
     def _weights(self) -> tuple[np.ndarray, ...]:
         return tuple([self._np(buffers(p)["weight"], torch.float32, name)
@@ -263,7 +273,9 @@ class NumbaBackend:
         action, steps = np.empty((2, B), dtype=np.int64)      # (one allocation)
         silent = np.empty(B, dtype=np.bool_)
         pm = np.empty((B, na), dtype=np.int64)
-        args = (state.numpy(), self._np(bufs["visits"], torch.float32, "visits"),
+        rule = traces.settle if traces is not None else None
+        args = (rule is not None, _NO_RULE if rule is None else self._rule(rule)[0],
+                state.numpy(), self._np(bufs["visits"], torch.float32, "visits"),
                 self._np(bufs["noise_pos"], torch.int64, "noise_pos"), self._table,
                 *self._graph_args, self._weights(), c.input_current,
                 explore and c.explore_std > 0, c.explore_std, c.explore_half_visits, learn,
@@ -272,9 +284,11 @@ class NumbaBackend:
         threads = torch.get_num_threads() if B >= PARALLEL_MIN_BATCH else 1
         if threads > 1:
             jit.set_threads(threads)
-            _call(_decide_parallel, threads * PARALLEL_CHUNKS_PER_THREAD, *args)
+            bad = _call(decide_parallel, threads, *args, LANES)
         else:
-            _call(_decide, *args)
+            bad = _call(decide, *args, LANES)
+        if bad and rule is not None:
+            self._check(bad, rule)
         rast = None
         if record:
             rast = torch.from_numpy(raster).transpose(0, 1)[:int(steps.max())]
@@ -295,7 +309,10 @@ class NumbaBackend:
 
     # --- the rule's reward bookkeeping -------------------------------------------------------
     def _rule(self, rule: RSTDPRule) -> tuple[Any, ...]:
-        """The rule's buffers (views), the weights, and the constants as kernel arrays."""
+        """(rule, elig, ws): the rule's buffers (views) and constants as the kernels' ``rule``
+        tuple (V, pending reward and discount, has_pending, last_state, dopamine, the
+        projections' offsets and signs, bounds, TD constants, release constants); its
+        eligibility; the plastic weights."""
         k = rule.constants()
         bounds = tuple([(p.w_min, p.w_max) for _, p, _ in self._projs])
         if (k, bounds) != self._rule_key:
@@ -305,14 +322,14 @@ class NumbaBackend:
                 np.array([k.learning_rate, k.dopamine_decay], dtype=np.float32))
             self._rule_key = (k, bounds)
         b = buffers(rule)
-        return (self._np(b["baseline"], torch.float32, "the critic (baseline)"),
-                self._np(b["pending_reward"], torch.float32, "pending_reward"),
-                self._np(b["pending_discount"], torch.float32, "pending_discount"),
-                self._np(b["has_pending"], torch.bool, "has_pending"),
-                self._np(b["last_state"], torch.int64, "last_state"),
-                self._np(b["dopamine"], torch.float32, "dopamine"),
-                self._np(b["elig"], torch.float32, "rule eligibility"),
-                self._weights(), self._rule_ints, self._signs) + self._rule_arrays
+        arrays = (self._np(b["baseline"], torch.float32, "the critic (baseline)"),
+                  self._np(b["pending_reward"], torch.float32, "pending_reward"),
+                  self._np(b["pending_discount"], torch.float32, "pending_discount"),
+                  self._np(b["has_pending"], torch.bool, "has_pending"),
+                  self._np(b["last_state"], torch.int64, "last_state"),
+                  self._np(b["dopamine"], torch.float32, "dopamine"),
+                  self._rule_ints, self._signs) + self._rule_arrays
+        return arrays, self._np(b["elig"], torch.float32, "rule eligibility"), self._weights()
 
     @staticmethod
     def _check(bad: int, rule: RSTDPRule) -> None:
@@ -323,7 +340,7 @@ class NumbaBackend:
                              f"rows were not settled")
 
     def settle(self, rule: RSTDPRule, rows: Any, next_state: torch.Tensor | None) -> None:
-        V, pend, pdisc, has_pend, last, dop, elig, ws, ri, signs, bounds, td_k, rel_k = \
+        (V, pend, pdisc, has_pend, last, dop, ri, signs, bounds, td_k, rel_k), elig, ws = \
             self._rule(rule)
         B = V.shape[0]
         r = np.array(_rows(rows, np.bool_, B, "rows"))
@@ -352,7 +369,7 @@ class NumbaBackend:
                 self.settle(rule, ended, None)
 
     def release(self, rule: RSTDPRule, release: Any, rows: Any) -> None:
-        _, _, _, _, _, dop, elig, ws, ri, signs, bounds, _, rel_k = self._rule(rule)
+        (_, _, _, _, _, dop, ri, signs, bounds, _, rel_k), elig, ws = self._rule(rule)
         B = dop.shape[0]
         _call(_release, _rows(rows, np.bool_, B, "rows"),
               _rows(release, np.float32, B, "release"), dop, elig, ws, ri, signs, bounds,

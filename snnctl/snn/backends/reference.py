@@ -43,6 +43,8 @@ class ReferenceBackend:
     # --- decisions ---------------------------------------------------------------------------
     def decide(self, net: BDMSNN, state: torch.Tensor, explore: bool,
                traces: Traces | None, record: bool) -> Decision:
+        if traces is not None and traces.settle is not None:
+            self.settle(traces.settle, traces.settle.has_pending, state)
         c = net.config
         B, N, na, T = net.batch, net.n_neurons, net.na, net.horizon
         dev, dt = net.bias.device, net.dtype
