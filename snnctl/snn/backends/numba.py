@@ -227,7 +227,7 @@ class NumbaBackend:
         self._rule_ints = np.array([[net.synapse_offsets[n], p.n_synapses]
                                     for n, p in net.plastic.items()], dtype=np.int64)
         self._rule_key: tuple | None = None
-        self._rule_arrays: tuple[np.ndarray, ...] = ()
+        self._rule_consts: tuple[np.ndarray, ...] = ()
         self._views: dict[str, tuple[torch.Tensor, int, np.ndarray]] = {}
 
     def _np(self, t: torch.Tensor, dtype: torch.dtype, what: str) -> np.ndarray:
@@ -274,7 +274,7 @@ class NumbaBackend:
         silent = np.empty(B, dtype=np.bool_)
         pm = np.empty((B, na), dtype=np.int64)
         rule = traces.settle if traces is not None else None
-        args = (rule is not None, _NO_RULE if rule is None else self._rule(rule)[0],
+        args = (rule is not None, _NO_RULE if rule is None else self._rule_arrays(rule),
                 state.numpy(), self._np(bufs["visits"], torch.float32, "visits"),
                 self._np(bufs["noise_pos"], torch.int64, "noise_pos"), self._table,
                 *self._graph_args, self._weights(), c.input_current,
@@ -309,27 +309,32 @@ class NumbaBackend:
 
     # --- the rule's reward bookkeeping -------------------------------------------------------
     def _rule(self, rule: RSTDPRule) -> tuple[Any, ...]:
-        """(rule, elig, ws): the rule's buffers (views) and constants as the kernels' ``rule``
-        tuple (V, pending reward and discount, has_pending, last_state, dopamine, the
-        projections' offsets and signs, bounds, TD constants, release constants); its
-        eligibility; the plastic weights."""
+        """(rule, elig, ws): :meth:`_rule_arrays`, the rule's eligibility, the plastic
+        weights."""
+        return (self._rule_arrays(rule),
+                self._np(buffers(rule)["elig"], torch.float32, "rule eligibility"),
+                self._weights())
+
+    def _rule_arrays(self, rule: RSTDPRule) -> tuple[np.ndarray, ...]:
+        """The rule's buffers (views) and constants as the kernels' ``rule`` tuple: V,
+        pending reward and discount, has_pending, last_state, dopamine, the projections'
+        offsets and signs, bounds, TD constants, release constants."""
         k = rule.constants()
         bounds = tuple([(p.w_min, p.w_max) for _, p, _ in self._projs])
         if (k, bounds) != self._rule_key:
-            self._rule_arrays = (
+            self._rule_consts = (
                 np.array(bounds, dtype=np.float32),
                 np.array([k.one_minus_gamma, k.gamma, k.critic_rate], dtype=np.float32),
                 np.array([k.learning_rate, k.dopamine_decay], dtype=np.float32))
             self._rule_key = (k, bounds)
         b = buffers(rule)
-        arrays = (self._np(b["baseline"], torch.float32, "the critic (baseline)"),
-                  self._np(b["pending_reward"], torch.float32, "pending_reward"),
-                  self._np(b["pending_discount"], torch.float32, "pending_discount"),
-                  self._np(b["has_pending"], torch.bool, "has_pending"),
-                  self._np(b["last_state"], torch.int64, "last_state"),
-                  self._np(b["dopamine"], torch.float32, "dopamine"),
-                  self._rule_ints, self._signs) + self._rule_arrays
-        return arrays, self._np(b["elig"], torch.float32, "rule eligibility"), self._weights()
+        return (self._np(b["baseline"], torch.float32, "the critic (baseline)"),
+                self._np(b["pending_reward"], torch.float32, "pending_reward"),
+                self._np(b["pending_discount"], torch.float32, "pending_discount"),
+                self._np(b["has_pending"], torch.bool, "has_pending"),
+                self._np(b["last_state"], torch.int64, "last_state"),
+                self._np(b["dopamine"], torch.float32, "dopamine"),
+                self._rule_ints, self._signs) + self._rule_consts
 
     @staticmethod
     def _check(bad: int, rule: RSTDPRule) -> None:
