@@ -115,7 +115,7 @@ def decide_chunks(c0, c1, order, starts, st, visits, pos_b, table, g_bias, f_ptr
     pw = f64[NL:NL + S1 * L].reshape((S1, L))         # signed plastic weights of the lanes
     noise = f64[NL + S1 * L:NL + S1 * L + na * L].reshape((na, L))
     sigma = f64[NL + S1 * L + na * L:]
-    i64 = np.zeros(8 * N + 6 * L + na * L, dtype=np.int64)
+    i64 = np.zeros(8 * N + 7 * L + na * L, dtype=np.int64)
     mark = i64[:N]                                    # the tick a neuron was last dirty on
     mark[:] = -1
     dirty = i64[N:2 * N]
@@ -132,7 +132,8 @@ def decide_chunks(c0, c1, order, starts, st, visits, pos_b, table, g_bias, f_ptr
     first = i64[8 * N + 3 * L:8 * N + 4 * L]          # the step of its first PM spike
     end = i64[8 * N + 4 * L:8 * N + 5 * L]            # the step its decision ends on
     lefts = i64[8 * N + 5 * L:8 * N + 6 * L]          # its steps left after this one
-    counts = i64[8 * N + 6 * L:].reshape((na, L))     # its PM spikes
+    at = i64[8 * N + 6 * L:8 * N + 7 * L]            # its noise table index on this step
+    counts = i64[8 * N + 7 * L:].reshape((na, L))     # its PM spikes
     bools = np.zeros(N + L + na * L, dtype=np.bool_)
     pre_on = bools[:N]                                # a plastic pre neuron has spiked
     alive = bools[N:N + L]                            # the lane has a network
@@ -179,6 +180,7 @@ def decide_chunks(c0, c1, order, starts, st, visits, pos_b, table, g_bias, f_ptr
                                                                 / half)))
                 visits[b, s] += 1
                 net[q], sigma[q], pos[q], t_of[q] = b, sig, pos_b[b], 0
+                at[q] = pos_b[b] % SIZE
                 alive[q], first[q], end[q] = True, -1, T
                 n_alive += 1
                 for a in range(na):
@@ -216,10 +218,14 @@ def decide_chunks(c0, c1, order, starts, st, visits, pos_b, table, g_bias, f_ptr
                     n_d = _touch(j, tick, mark, dirty, n_d)
             for r in range(n_prev):                  # the spikes of the previous step arrive
                 i = prev_list[r]
+                left_i = -1                           # the most steps left where i spiked
+                for q in range(nl):
+                    if prev[i, q] != 0:
+                        left_i = max(left_i, lefts[q])
                 for e in range(f_ptr[i], f_ptr[i + 1]):
                     j = f_post[e]
                     r_j = rs[j]
-                    if r_j <= left:
+                    if r_j <= left_i:
                         w64 = f_w[e]
                         got = False
                         for q in range(nl):
@@ -231,7 +237,7 @@ def decide_chunks(c0, c1, order, starts, st, visits, pos_b, table, g_bias, f_ptr
                 for e in range(p_ptr[i], p_ptr[i + 1]):
                     j = p_post[e]
                     r_j = rs[j]
-                    if r_j <= left:
+                    if r_j <= left_i:
                         got = False
                         for q in range(nl):
                             hit = prev[i, q] != 0 and r_j <= lefts[q]
@@ -240,11 +246,12 @@ def decide_chunks(c0, c1, order, starts, st, visits, pos_b, table, g_bias, f_ptr
                         if got:
                             n_d = _touch(j, tick, mark, dirty, n_d)
                 pre_on[i] = True
-            if explore:
+            if explore:                               # (table[(pos + t na + a) % SIZE])
                 for a in range(na):
                     for q in range(nl):
-                        noise[a, q] = np.float64(table[(pos[q] + t_of[q] * na + a) % SIZE]) \
-                            * sigma[q]
+                        k = at[q] + a
+                        k = k - SIZE if k >= SIZE else k
+                        noise[a, q] = np.float64(table[k]) * sigma[q]
             n_now = 0
             n_off = 0
             for r in range(n_d):
@@ -335,6 +342,7 @@ def decide_chunks(c0, c1, order, starts, st, visits, pos_b, table, g_bias, f_ptr
                 if not alive[q]:
                     continue
                 t_of[q] += 1
+                at[q] = at[q] + na - SIZE if at[q] + na >= SIZE else at[q] + na
                 if t_of[q] < end[q]:
                     continue
                 alive[q] = False
