@@ -27,6 +27,11 @@ FLOAT_TOL = 1e-6
 """Traces, weights and critic: allclose (the backends are bit-identical today)."""
 
 
+def _cfg_id(cfg):
+    """A test id for a config override dict."""
+    return ",".join(f"{k}={v}" for k, v in cfg.items()) or "default"
+
+
 def _nets(backend, ns, na, B, **cfg):
     out = []
     for name in ("reference", backend):
@@ -68,20 +73,19 @@ def _decide_and_learn(pairs, ns, B, n, seed):
 
 @pytest.mark.parametrize("backend", FAST)
 @pytest.mark.parametrize("ns,na", SIZES)
-@pytest.mark.parametrize("cfg", RULES, ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items())
-                         or "default")
+@pytest.mark.parametrize("cfg", RULES, ids=_cfg_id)
 def test_decisions_and_learning_equal_the_reference(backend, ns, na, cfg):
     pairs = _nets(backend, ns, na, 3, **cfg)
     _decide_and_learn(pairs, ns, 3, 60, seed=ns * 10 + na)
 
 
 @pytest.mark.parametrize("ns,na", [(9, 2), (20, 3)])
-@pytest.mark.parametrize("cfg", RULES, ids=lambda c: ",".join(f"{k}={v}" for k, v in c.items())
-                         or "default")
+@pytest.mark.parametrize("cfg", RULES, ids=_cfg_id)
 def test_many_networks_in_one_state_side_by_side_equal_the_reference(ns, na, cfg, monkeypatch):
-    """The numba kernel runs the networks of one state on lanes in lock-step, a finished
-    lane taking the state's next network: with 8 lanes and ~40 networks per state (states
-    drawn from three), every lane is refilled several times, next to lanes at other steps."""
+    """The numba kernel runs the networks of one state side by side on lanes, each at its
+    own step, a finished lane taking the state's next network: with 8 lanes and ~40 networks
+    per state (states drawn from three), every lane is refilled several times, next to lanes
+    at other steps."""
     monkeypatch.setattr(numba_backend, "LANES", 8)
     B = 120
     pairs = _nets("numba", ns, na, B, **cfg)

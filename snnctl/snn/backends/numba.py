@@ -22,6 +22,7 @@ the same kernel call as the decision (``Traces.settle``). Kernels get NumPy view
 network's tensors on every call and keep nothing between calls but the network's structure
 (rebuilt whenever a fixed weight or the bias changes).
 """
+
 from __future__ import annotations
 
 import math
@@ -58,9 +59,10 @@ _ANNOUNCED: set[Callable[..., Any]] = set()
 _EMPTY_F32_2D = np.zeros((0, 0), dtype=np.float32)
 _EMPTY_BOOL_3D = np.zeros((1, 1, 1), dtype=np.bool_)
 _EMPTY_I64 = np.zeros(0, dtype=np.int64)
-_F32, _I64 = np.zeros(0, dtype=np.float32), np.zeros((0, 2), dtype=np.int64)
-_NO_RULE = (np.zeros((0, 0), dtype=np.float32), _F32, _F32, np.zeros(0, dtype=np.bool_),
-            _EMPTY_I64, _F32, _I64, _F32, np.zeros((0, 2), dtype=np.float32), _F32, _F32)
+_EMPTY_F32 = np.zeros(0, dtype=np.float32)
+_NO_RULE = (_EMPTY_F32_2D, _EMPTY_F32, _EMPTY_F32, np.zeros(0, dtype=np.bool_), _EMPTY_I64,
+            _EMPTY_F32, np.zeros((0, 2), dtype=np.int64), _EMPTY_F32,
+            np.zeros((0, 2), dtype=np.float32), _EMPTY_F32, _EMPTY_F32)
 """The kernels' ``rule`` tuple of a decision that settles nothing (the types of a rule's)."""
 
 
@@ -155,8 +157,8 @@ def _graph(net: BDMSNN) -> _Graph:
     a_ptr = np.zeros(N + 1, dtype=np.int64)
     np.cumsum(np.bincount(pres, minlength=N), out=a_ptr[1:])
     a_post = np.concatenate([f_post, p_post])[np.argsort(pres, kind="stable")]
-    reach, can = _call(reach_steps, net.ns, na, in0, noise0, pm0, a_ptr, a_post, p_ptr, p_post,
-                  active)
+    reach, can = _call(reach_steps, net.ns, na, in0, noise0, pm0, a_ptr, a_post, p_ptr,
+                       p_post, active)
     ints = np.array([net.ns, na, net.horizon, c.feedback_steps, c.readout == "count",
                      in0, noise0, pm0, has_floor, skip, len(posts),
                      net.noise_window], dtype=np.int64)

@@ -28,6 +28,7 @@ reference's order and precision, see :mod:`snnctl.snn.bdm`):
 So the actions, steps, spikes, visits, noise positions and eligibility equal the reference's
 (``tests/test_backends.py``).
 """
+
 from __future__ import annotations
 
 import math
