@@ -3,14 +3,14 @@
     python benchmarks/bench_baselines.py [--ppo-steps 50000] [--full] [--decisions 2000]
 
 1. Training-env throughput: the project's vector backend through the SB3 adapter
-   (:class:`baselines.ppo.PlateVecEnv`) against SB3's ``make_vec_env`` (a ``DummyVecEnv`` of
+   (:class:`snnctl.baselines.ppo.PlateVecEnv`) against SB3's ``make_vec_env`` (a ``DummyVecEnv`` of
    single ``BallOnPlateEnv``), both with ``n_envs`` of the default :class:`PPOConfig`.
 2. PPO training: steps/s of the default config on ``--ppo-steps`` steps (a measured fraction
    of the default budget; the wall time of the default budget is extrapolated and labelled
    so), or the full budget with ``--full``.
 3. Decision latency (one decision for both axes of one plate, wall time of ``predict``):
    p50 / p99 / max in microseconds for PPO, LQR, PD, and the SNN when
-   ``snnctl.controllers.snn`` exists.
+   ``snnctl.controllers.bdm_snn`` exists.
 
 ``torch.set_num_threads(1)``; the machine's cores may be shared, so numbers vary run to run.
 """
@@ -28,10 +28,10 @@ import numpy as np
 import torch
 
 import snnctl  # noqa: F401  (registers the env)
-from baselines.classical import LQRController, PDController
-from baselines.ppo import PlateVecEnv, PPOConfig, train_ppo
+from snnctl.baselines.classical import LQRController, PDController
+from snnctl.baselines.ppo import PlateVecEnv, PPOConfig, train_ppo
 from snnctl.envs import BallOnPlateEnv, BallOnPlateVectorEnv, DecisionParams, PlantParams
-from snnctl.evaluation.metrics import latency_stats_us
+from snnctl.metrics import latency_stats_us
 
 LATENCY_PERCENTILES = (50.0, 99.0)
 """Reported latency percentiles."""
@@ -82,10 +82,10 @@ def decision_latency_us(controller, plant: PlantParams, decision: DecisionParams
 
 
 def snn_controller(plant: PlantParams, decision: DecisionParams) -> Any | None:
-    """The SNN controller with its default config (as ``snnctl.runner`` builds it), if
-    ``snnctl.controllers.snn`` exists; None (with a printed reason) otherwise."""
+    """The SNN controller with its default config (as ``snnctl.runs.session`` builds it), if
+    ``snnctl.controllers.bdm_snn`` exists; None (with a printed reason) otherwise."""
     try:
-        from snnctl.controllers.snn import BDMSNNController
+        from snnctl.controllers.bdm_snn import BDMSNNController
         from snnctl.snn.config import BDMSNNConfig
     except ImportError as err:
         print(f"  (no SNN controller to compare: {err})")

@@ -31,9 +31,10 @@ from pathlib import Path
 
 import torch
 
-from snnctl import checkpoint, runner
+from snnctl.common.io import atomic_torch_save
 from snnctl.envs import PlantParams
-from snnctl.io import atomic_torch_save
+from snnctl.runs import checkpoint
+from snnctl.runs import session as runner
 from snnctl.snn.config import BDMSNNConfig
 
 SHM = Path("/dev/shm")

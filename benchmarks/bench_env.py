@@ -28,7 +28,7 @@ import numpy as np
 import snnctl  # noqa: F401  (registers the env)
 from snnctl.controllers import RegionPolicyController
 from snnctl.envs import ENV_ID, BallOnPlateEnv, BallOnPlateVectorEnv
-from snnctl.envs.compiled import kernels_ready, numpy_twins
+from snnctl.physics.compiled import kernels_ready, numpy_twins
 
 VECTOR_SIZES = (1, 64, 1024, 4096)
 PLATE_STEPS_PER_RUN = 400_000

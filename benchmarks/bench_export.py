@@ -1,13 +1,14 @@
-"""NIR export speed: ``snnctl.export.export_run`` of a run folder, and its parts.
+"""NIR export speed: ``snnctl.experiments.export.export_run`` of a run folder, and its parts.
 
 Times, in this process, ``--repeat`` times each (medians):
 
-* **read**: ``snnctl.checkpoint.read_checkpoint`` of the run (the reference: every use of a
+* **read**: ``snnctl.runs.checkpoint.read_checkpoint`` of the run (the reference: every use of a
   run folder pays it; the checkpoint holds the trajectory so far, so it grows with the run);
-* **load**: :func:`snnctl.export.load_trained` (read + the controller rebuilt and loaded);
-* **graph**: :func:`snnctl.export.to_nir` on the loaded controller;
-* **write**: :func:`snnctl.export.write_nir` (``nir.write`` into memory, atomic write);
-* **export**: :func:`snnctl.export.export_run`, all of it.
+* **load**: :func:`snnctl.experiments.export.load_trained` (read + the controller rebuilt and
+  loaded);
+* **graph**: :func:`snnctl.experiments.export.to_nir` on the loaded controller;
+* **write**: :func:`snnctl.experiments.export.write_nir` (``nir.write`` into memory, atomic write);
+* **export**: :func:`snnctl.experiments.export.export_run`, all of it.
 
 Prints each median and the ratio export / read. Without ``--run`` it first trains a
 ``bdm_snn`` run of ``--steps`` steps (5000: the default run) into a temporary folder.
@@ -24,9 +25,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from snnctl import export, runner
-from snnctl.checkpoint import read_checkpoint
-from snnctl.evaluation.metrics import MetricsParams
+from snnctl.experiments import export
+from snnctl.metrics import MetricsParams
+from snnctl.runs import session as runner
+from snnctl.runs.checkpoint import read_checkpoint
 from snnctl.snn.config import BDMSNNConfig
 
 

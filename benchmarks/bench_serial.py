@@ -12,7 +12,7 @@ serial env with a controller for ``--steps`` lock-step iterations and prints, in
 * ``host``: loop minus rtt, the host's own work per iteration.
 
 Each measurement runs in a child process. ``--reference REV`` (a git revision, e.g. the
-main branch before a change) exports that revision's ``snnctl`` and ``baselines`` to a
+main branch before a change) exports that revision's ``snnctl`` and ``snnctl.baselines`` to a
 temporary folder and measures its host code on the clean line too, in rounds alternating
 with the current code (both against the current emulator), so that the machine's drift
 hits both alike; the ratio of the pooled p50s is printed. The noisy line (``--noisy``, the
@@ -65,7 +65,7 @@ def measure(steps: int, warmup: int, controller: str, emulator_flags: list[str],
 
     plant, dec = PlantParams(), DecisionParams()
     if controller == "snn":
-        from snnctl.controllers.snn import BDMSNNController
+        from snnctl.controllers.bdm_snn import BDMSNNController
         from snnctl.snn import BDMSNNConfig
 
         ctl = BDMSNNController(plant, dec, BDMSNNConfig(), seed=0)
@@ -113,9 +113,9 @@ def _child_main(args: argparse.Namespace) -> int:
 
 # --- the parent: rounds, reference tree, report ------------------------------------------------
 def export_revision(rev: str, into: Path) -> Path:
-    """``snnctl/`` and ``baselines/`` of git revision ``rev`` under ``into``."""
+    """``snnctl/`` and ``snnctl.baselines/`` of git revision ``rev`` under ``into``."""
     archive = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", rev, "snnctl",
-                              "baselines"], capture_output=True, check=False)
+                              "snnctl.baselines"], capture_output=True, check=False)
     if archive.returncode != 0:
         raise SystemExit(f"bench_serial: cannot export revision {rev!r}: "
                          f"{archive.stderr.decode().strip()}")

@@ -34,7 +34,7 @@ import time
 import numpy as np
 import torch
 
-from snnctl.controllers.snn import BDMSNNController
+from snnctl.controllers.bdm_snn import BDMSNNController
 from snnctl.envs import BallOnPlateVectorEnv
 from snnctl.snn import BDMSNNConfig
 from snnctl.snn.backends import numba as numba_backend
@@ -123,7 +123,7 @@ def decision_cost_us(ns: int, na: int, batch: int, backend: str, n: int) -> np.n
 def layouts(n: int) -> None:
     """Print the decision cost of every layout of :data:`LAYOUTS` per backend (p50, ratio to
     the paper layout's on the same backend), then the robust task's cost per control step."""
-    from snnctl.cli import preset
+    from snnctl.cli.app import preset
 
     print(f"\n{'layout':<30} {'backend':>9} {'p50 us':>8} {'p99 us':>8} {'vs paper':>8}")
     for backend, _ in PATHS:

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from snnctl.evaluation.runfiles import CARTPOLE_METRIC_KEYS, METRICS_FILE, read_metrics_json
-from snnctl.io import atomic_write_json
+from snnctl.common.io import atomic_write_json
+from snnctl.runs.files import CARTPOLE_METRIC_KEYS, METRICS_FILE, read_metrics_json
 
 
 def seed_range(text: str) -> list[int]:
@@ -58,7 +58,7 @@ def one_run(method: str, seed: int, out: Path) -> tuple[str, int, dict | None, f
                 f"controller={'ppo' if method == 'ppo' else 'bdm_snn_cartpole'}",
                 f"seed={seed}", f"hydra.run.dir={run_dir}", "progress=none", "plots=false"]
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "snnctl.cli", *args], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "snnctl.cli.app", *args], capture_output=True,
                           text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:

@@ -5,7 +5,7 @@ enough to reach the target under turbulence and to hold it on a frictionless pla
 script measures the learning signal any per-state learner gets from the shaped reward, to
 tell a weak learner from a weak signal.
 
-The reference policy (:func:`~snnctl.envs.decision.correct_action`, a diagnostic; no learner
+The reference policy (:func:`~snnctl.physics.decision.correct_action`, a diagnostic; no learner
 uses it) runs on ``--plates`` plates, with the action of each *sojourn* (the steps the
 discretised state stays the same) replaced by a random one with probability
 ``--explore``. For every sojourn in state s the semi-MDP TD target is recorded,
@@ -42,10 +42,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from policy_search import INIT_POS_MIN_M, reset_with_seeds  # noqa: E402
 from snn_learning import _parse_value  # noqa: E402
 
-from snnctl.cli import preset  # noqa: E402
+from snnctl.cli.app import preset  # noqa: E402
 from snnctl.envs import BallOnPlateVectorEnv  # noqa: E402
-from snnctl.envs import decision as dp  # noqa: E402
-from snnctl.evaluation.metrics import in_target_mask, time_in_target_frac, time_to_target_s  # noqa: E402
+from snnctl.metrics import in_target_mask, time_in_target_frac, time_to_target_s  # noqa: E402
+from snnctl.physics import decision as dp  # noqa: E402
 from snnctl.tasks.plate import PlateTask  # noqa: E402
 
 HOLD_S = 1.0

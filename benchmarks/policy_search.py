@@ -29,8 +29,8 @@ from gymnasium.utils import seeding
 from snn_learning import _parse_value  # noqa: E402  (benchmarks/ is this script's folder)
 
 from snnctl.envs import BallOnPlateVectorEnv
-from snnctl.envs import decision as dp
-from snnctl.evaluation.metrics import time_to_target_s
+from snnctl.metrics import time_to_target_s
+from snnctl.physics import decision as dp
 
 HOLD_S = 1.0
 """Hold time of the time-to-target metric (metrics.md default)."""

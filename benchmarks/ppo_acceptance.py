@@ -1,6 +1,6 @@
 """PPO acceptance (issue 5): train with the default budget, evaluate over 5 seeds.
 
-Trains :func:`baselines.ppo.train_ppo` with the default :class:`PPOConfig` (or loads a saved
+Trains :func:`snnctl.baselines.ppo.train_ppo` with the default :class:`PPOConfig` (or loads a saved
 model with ``--load``), then rolls out one 5000-step deterministic episode per evaluation seed
 on the unmodified default env (``BallOnPlateVectorEnv``, plate i seeded ``seed_base + i``,
 the same as a single env reset with that seed) and prints, per seed and as the median, the
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from snnctl.common.io import atomic_write_json
 from snnctl.envs import BallOnPlateVectorEnv, DecisionParams, PlantParams
-from snnctl.io import atomic_write_json
 
 EPISODE_STEPS = 5000
 """Evaluation episode length (control periods)."""
@@ -65,7 +65,7 @@ def rollout_in_target(controller, plant: PlantParams, decision: DecisionParams,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from baselines.ppo import MODEL_FILENAME, PPOConfig, PPOController, train_ppo
+    from snnctl.baselines.ppo import MODEL_FILENAME, PPOConfig, PPOController, train_ppo
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run-dir", type=Path, default=Path("runs/ppo_acceptance"))

@@ -96,7 +96,7 @@ def abort_probability(corrupt_rate: float, drop_rate: float, read_timeout_s: flo
 
 def _rates(faults: list[str]) -> tuple:
     """(corrupt_rate, drop_rate) of the emulator flags."""
-    from snnctl.hardware.emulator_cli import build_parser
+    from snnctl.cli.emulator import build_parser
 
     args = build_parser().parse_args(faults)
     return args.corrupt_rate, args.drop_rate

@@ -24,7 +24,7 @@ with seed s + i) with its own two networks.
 
 ``--set`` overrides BDMSNNConfig fields, ``--env`` env keywords (PlantParams /
 DecisionParams fields). ``correct/state`` is a diagnostic: per state, the fraction of the
-networks whose larger D1 weight picks :func:`~snnctl.envs.decision.correct_action` (the
+networks whose larger D1 weight picks :func:`~snnctl.physics.decision.correct_action` (the
 learner never sees it).
 """
 
@@ -38,14 +38,14 @@ import time
 import numpy as np
 import torch
 
-from baselines.classical import LQRController
-from snnctl.cli import preset
-from snnctl.controllers.snn import BDMSNNController
+from snnctl.baselines.classical import LQRController
+from snnctl.cli.app import preset
+from snnctl.common.io import atomic_write_json
+from snnctl.controllers.bdm_snn import BDMSNNController
 from snnctl.envs import BallOnPlateVectorEnv
 from snnctl.envs.ball_on_plate import make_params
-from snnctl.envs.decision import correct_action
-from snnctl.evaluation.metrics import in_target_mask, time_in_target_frac, time_to_target_s
-from snnctl.io import atomic_write_json
+from snnctl.metrics import in_target_mask, time_in_target_frac, time_to_target_s
+from snnctl.physics.decision import correct_action
 from snnctl.snn import BDMSNNConfig
 
 HOLD_S = 1.0

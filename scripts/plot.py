@@ -2,7 +2,7 @@
 
 import sys
 
-from snnctl.evaluation.plots import plot_run
+from snnctl.experiments.plots import plot_run
 
 if __name__ == "__main__":
     if len(sys.argv) < 2:

@@ -9,8 +9,8 @@ __version__ = "0.1.0"
 
 
 def _register() -> None:
-    from .envs import ENV_ID
-    from .envs.ball_on_plate import DEFAULT_MAX_EPISODE_STEPS
+    from snnctl.envs import ENV_ID
+    from snnctl.envs.ball_on_plate import DEFAULT_MAX_EPISODE_STEPS
 
     if ENV_ID not in _gym.registry:
         _gym.register(

@@ -1,7 +1,8 @@
 """What a run is: :class:`RunSpec`, every setting of one run as typed objects (no Hydra).
 
-The CLI (:mod:`snnctl.cli`) builds it from the composed config; the runner
-(:mod:`snnctl.runner`) runs it; checkpoints (:mod:`snnctl.checkpoint`) store it as plain data.
+The CLI (:mod:`snnctl.cli.app`) builds it from the composed config; the runner
+(:mod:`snnctl.runs.session`) runs it; checkpoints (:mod:`snnctl.runs.checkpoint`) store it as
+plain data.
 """
 
 from __future__ import annotations
@@ -10,9 +11,9 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from .envs import decision as dp
-from .envs.params import PlantParams
-from .evaluation.metrics import MetricsParams
+from snnctl.metrics import MetricsParams
+from snnctl.physics import decision as dp
+from snnctl.physics.params import PlantParams
 
 MODES = ("sim", "ppo", "serial")
 """What a run can be: the SNN (or any controller) on the simulator, PPO train+evaluate, or a
@@ -28,7 +29,7 @@ def _check_int(name: str, v: Any, low: int) -> None:
 
 @dataclass(frozen=True)
 class TrainingSpec:
-    """A training phase before the scored steps (``train.*``; :mod:`snnctl.training`).
+    """A training phase before the scored steps (``train.*``; :mod:`snnctl.experiments.training`).
 
     With ``steps`` > 0 the controller first learns for ``steps`` environment steps on the
     run's plate, in ``episode_steps``-step episodes from random starts, from fresh weights
@@ -73,7 +74,7 @@ class RunSpec:
     """Stop after this many episodes (0: after ``steps`` steps only; ``steps`` bounds it)."""
     plant: PlantParams = field(default_factory=PlantParams)
     task: Any = field(default_factory=dp.DecisionParams)
-    """The task config: the plate's :class:`~snnctl.envs.decision.DecisionParams`, or
+    """The task config: the plate's :class:`~snnctl.physics.decision.DecisionParams`, or
     another plant's (:class:`~snnctl.tasks.cartpole.CartPoleParams`)."""
     controller: str = "bdm_snn"
     controller_config: Any = None
@@ -82,7 +83,7 @@ class RunSpec:
     serial: Any = None
     """:class:`snnctl.hardware.config.SerialConfig` for ``mode="serial"``."""
     ppo: Any = None
-    """:class:`baselines.ppo_config.PPOConfig` for ``mode="ppo"`` / ``controller="ppo"``."""
+    """:class:`snnctl.baselines.ppo_config.PPOConfig` for ``mode="ppo"`` / ``controller="ppo"``."""
     checkpoint: str | None = None
     """Start the controller from this checkpoint (a run folder or a ``checkpoint.pt``)."""
     ppo_cache_dir: str | None = None

@@ -10,7 +10,7 @@ import pytest
 import torch
 from conftest import drive
 
-from snnctl.controllers.snn import BDMSNNController
+from snnctl.controllers.bdm_snn import BDMSNNController
 from snnctl.envs import BallOnPlateVectorEnv
 from snnctl.snn import BDMSNN, BDMSNNConfig, make_rule
 from snnctl.snn.backends import numba as numba_backend

@@ -25,7 +25,8 @@ import numpy as np
 import pytest
 import torch
 
-from snnctl import checkpoint, plaindata, runner
+from snnctl.common import plaindata
+from snnctl.common.io import CheckpointError, safe_torch_load
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
 from snnctl.envs.state_io import (
     BIT_GENERATORS,
@@ -34,9 +35,10 @@ from snnctl.envs.state_io import (
     plate_batch_from_data,
     plate_batch_to_data,
 )
-from snnctl.evaluation.metrics import MetricsParams
-from snnctl.evaluation.runfiles import read_trajectory_csv
-from snnctl.io import CheckpointError, safe_torch_load
+from snnctl.metrics import MetricsParams
+from snnctl.runs import checkpoint
+from snnctl.runs import session as runner
+from snnctl.runs.files import read_trajectory_csv
 from snnctl.snn.config import BDMSNNConfig
 
 PLANT = PlantParams(turbulence_rate_hz=1.0)
@@ -81,17 +83,21 @@ def region_run(tmp_path_factory) -> Path:
 
 @contextlib.contextmanager
 def format_1_names():
-    """Pickle as format 1 did: RunSpec was then snnctl.runner.RunSpec and PPOConfig
-    baselines.ppo.PPOConfig (both are re-exported there; their modules are snnctl.spec and
-    baselines.ppo_config now)."""
-    from baselines.ppo_config import PPOConfig
-    from snnctl.spec import RunSpec
-    saved = RunSpec.__module__, PPOConfig.__module__
-    RunSpec.__module__, PPOConfig.__module__ = "snnctl.runner", "baselines.ppo"
+    """Pickle as format 1 did: every snnctl class under the module it lived in while snnctl
+    wrote format 1 (RunSpec as snnctl.runner.RunSpec, PPOConfig as baselines.ppo.PPOConfig;
+    many have moved since)."""
+    from snnctl.runs.migrate import LEGACY_MODULES, legacy_globals
+
+    classes = {obj.__qualname__: obj for obj, _ in legacy_globals()
+               if isinstance(obj, type) and obj.__qualname__ in LEGACY_MODULES}
+    saved = {name: cls.__module__ for name, cls in classes.items()}
+    for name, cls in classes.items():
+        cls.__module__ = LEGACY_MODULES[name][-1]   # the last: RunSpec's snnctl.runner
     try:
         yield
     finally:
-        RunSpec.__module__, PPOConfig.__module__ = saved
+        for name, cls in classes.items():
+            cls.__module__ = saved[name]
 
 
 def format_1_spec(spec_obj):
@@ -168,7 +174,7 @@ def test_resume_refuses_a_payload_without_running_it(tmp_path):
 
 
 def test_sim2real_refuses_a_payload_without_running_it(tmp_path, capsys):
-    from snnctl.hardware import sim2real as s2r
+    from snnctl.experiments import sim2real as s2r
 
     marker = tmp_path / "pwned"
     folder = payload_checkpoint(tmp_path / "evil", marker)
@@ -186,7 +192,7 @@ def test_sim2real_refuses_a_payload_without_running_it(tmp_path, capsys):
 
 # --- PPO models
 def small_ppo():
-    from baselines.ppo import PPOConfig
+    from snnctl.baselines.ppo import PPOConfig
 
     return PPOConfig(total_timesteps=128, n_envs=2, n_steps=64, batch_size=64, n_epochs=1,
                      net_arch_pi=(16,), net_arch_vf=(16,))
@@ -210,7 +216,7 @@ def rewritten_zip(data: bytes, replace: dict) -> bytes:
 
 
 def untrained_model_bytes(config, tmp_path: Path) -> bytes:
-    from baselines.ppo import make_model, save_model
+    from snnctl.baselines.ppo import make_model, save_model
 
     path = save_model(make_model(PLANT, DecisionParams(), config), tmp_path / "m.zip", config)
     return path.read_bytes()
@@ -241,7 +247,7 @@ def test_sb3s_own_load_would_run_the_data_payload(tmp_path):
 
 
 def test_ppo_cache_refuses_a_payload_without_running_it(tmp_path):
-    from baselines.ppo import POLICY_FILE
+    from snnctl.baselines.ppo import POLICY_FILE
 
     marker = tmp_path / "pwned"
     s = ppo_spec(tmp_path)
@@ -262,7 +268,7 @@ def test_ppo_cache_refuses_a_payload_without_running_it(tmp_path):
 def test_ppo_model_data_entry_is_never_read(tmp_path):
     """A cached model whose SB3 ``data`` entry is a payload loads from its weights and record
     alone: the run completes, the payload never runs, the run folder gets the same bytes."""
-    from baselines.ppo import PPOController
+    from snnctl.baselines.ppo import PPOController
 
     marker = tmp_path / "pwned"
     s = ppo_spec(tmp_path)
@@ -280,7 +286,7 @@ def test_ppo_model_data_entry_is_never_read(tmp_path):
 
 
 def test_ppo_model_without_snnctl_record_or_fitting_weights_is_refused(tmp_path):
-    from baselines.ppo import RECORD_FILE, PPOController, make_model
+    from snnctl.baselines.ppo import RECORD_FILE, PPOController, make_model
 
     config = small_ppo()
     model = make_model(PLANT, DecisionParams(), config)
@@ -299,7 +305,7 @@ def test_ppo_model_without_snnctl_record_or_fitting_weights_is_refused(tmp_path)
 
 
 def test_compare_never_unpickles_a_run_folder(tmp_path, good):
-    from snnctl.evaluation.compare import compare
+    from snnctl.experiments.compare import compare
 
     marker = tmp_path / "pwned"
     run = tmp_path / "runs" / "a"
@@ -412,7 +418,7 @@ def test_bad_resume_is_refused_and_writes_nothing(kind, tmp_path, good, region_r
 
 @pytest.mark.parametrize("kind", ["truncated", "foreign_pt", "damaged", "version_1"])
 def test_bad_sim2real_checkpoint_is_refused(kind, tmp_path, good, region_run):
-    from snnctl.hardware.sim2real import _load_snn
+    from snnctl.experiments.sim2real import _load_snn
 
     given, named, words = bad_checkpoint(kind, tmp_path, good, region_run)
     with pytest.raises(CheckpointError) as info:
@@ -451,7 +457,7 @@ def test_env_state_that_does_not_fit_is_a_checkpoint_error(tmp_path, good):
 
 # --- the command line
 def snnctl(args, cwd: Path):
-    return subprocess.run([sys.executable, "-m", "snnctl.cli", *args], cwd=cwd, env=ENV,
+    return subprocess.run([sys.executable, "-m", "snnctl.cli.app", *args], cwd=cwd, env=ENV,
                           capture_output=True, text=True, timeout=240)
 
 
@@ -498,7 +504,7 @@ def _flat_tensors(state, prefix=""):
 def test_resume_from_a_good_checkpoint_is_bit_exact(via, tmp_path):
     """Run 300 steps, declare them the first part of a 600-step run, resume: the result equals
     an uninterrupted 600-step run bit for bit (trajectory, weights, rule state, streams)."""
-    from snnctl.migrate import migrate_checkpoint
+    from snnctl.runs.migrate import migrate_checkpoint
 
     cut = tmp_path / "cut"
     runner.run(spec(), cut)
@@ -545,7 +551,7 @@ def test_checkpoint_file_is_plain_data(good):
 
 
 def test_migration_refuses_what_is_not_a_format_1_snnctl_checkpoint(tmp_path, good):
-    from snnctl.migrate import migrate_checkpoint
+    from snnctl.runs.migrate import migrate_checkpoint
 
     marker = tmp_path / "pwned"
     evil = payload_checkpoint(tmp_path / "evil", marker)
@@ -568,7 +574,7 @@ def test_migration_refuses_what_is_not_a_format_1_snnctl_checkpoint(tmp_path, go
 
 def test_migration_command_warns_converts_and_the_result_loads(tmp_path, good):
     v1 = write_v1(good, tmp_path / "old.pt")
-    proc = subprocess.run([sys.executable, "-m", "snnctl.migrate", str(v1),
+    proc = subprocess.run([sys.executable, "-m", "snnctl.runs.migrate", str(v1),
                            str(tmp_path / "new.pt")], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -583,8 +589,8 @@ def test_migration_command_warns_converts_and_the_result_loads(tmp_path, good):
 # ---------------------------------------------------------------------------------------
 # the codec and the env state
 def test_plain_data_codec_round_trips_every_config():
-    from baselines.classical import LQRConfig
-    from baselines.ppo import PPOConfig
+    from snnctl.baselines.classical import LQRConfig
+    from snnctl.baselines.ppo import PPOConfig
     from snnctl.hardware.config import SerialConfig
 
     s = spec(plant=PlantParams(init_pos_m=(0.08, -0.06), delay_steps=3), mode="serial",
@@ -676,10 +682,11 @@ def test_env_state_is_a_snapshot_and_rejects_what_does_not_fit():
 
 
 def test_a_format_1_checkpoint_naming_the_old_ppo_config_migrates(tmp_path):
-    """PPOConfig moved from baselines.ppo to baselines.ppo_config; a format-1 checkpoint
-    that pickled it under the old name still migrates, with the same config."""
-    from baselines.ppo_config import PPOConfig
-    from snnctl.migrate import migrate_checkpoint
+    """PPOConfig moved from baselines.ppo to baselines.ppo_config (now snnctl.baselines); a
+    format-1 checkpoint that pickled it under the old name still migrates, with the same
+    config."""
+    from snnctl.baselines.ppo_config import PPOConfig
+    from snnctl.runs.migrate import migrate_checkpoint
 
     cut = tmp_path / "cut"
     runner.run(spec(), cut)

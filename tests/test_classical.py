@@ -1,4 +1,4 @@
-"""Classical baselines (issue 5): PD from its design rule, discrete LQR on the augmented plant."""
+"""Classical baselines: PD from its design rule, discrete LQR on the augmented plant."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from baselines.classical import (
+from snnctl.baselines.classical import (
     LQRConfig,
     LQRController,
     PDConfig,

@@ -13,15 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from snnctl.evaluation.metrics import REQUIRED_METRIC_KEYS
-from snnctl.evaluation.runfiles import TRAJECTORY_COLUMNS, read_trajectory_csv
+from snnctl.metrics import REQUIRED_METRIC_KEYS
+from snnctl.runs.files import TRAJECTORY_COLUMNS, read_trajectory_csv
 
 SHORT = ["steps=1100", "progress=none", "checkpoint_every=500"]
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "PYTHONUNBUFFERED": "1"}
 
 
 def snnctl(args, cwd: Path, timeout: float = 240, check: bool = True):
-    proc = subprocess.run([sys.executable, "-m", "snnctl.cli", *args], cwd=cwd, env=ENV,
+    proc = subprocess.run([sys.executable, "-m", "snnctl.cli.app", *args], cwd=cwd, env=ENV,
                           capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"snnctl {args} failed ({proc.returncode}):\n{proc.stdout}\n"
@@ -79,7 +79,7 @@ def test_tensorboard_events_are_readable(default_run):
 
 
 def test_checkpoint_loads_and_restarts_a_controller(default_run, tmp_path):
-    from snnctl.checkpoint import load_checkpoint
+    from snnctl.runs.checkpoint import load_checkpoint
 
     run, _ = default_run
     state = load_checkpoint(run)
@@ -94,7 +94,7 @@ def test_overrides_take_effect(tmp_path):
     snnctl(SHORT + ["controller=lqr", "plant.delay_steps=3", "plant.init_pos_m=[0.08,-0.06]",
                     "plant.turbulence_rate_hz=0.5", "seed=7", "hydra.run.dir=r",
                     "plots=false"], tmp_path)
-    from snnctl.checkpoint import load_checkpoint
+    from snnctl.runs.checkpoint import load_checkpoint
 
     spec = load_checkpoint(tmp_path / "r")["spec"]
     assert spec.plant.delay_steps == 3 and spec.plant.turbulence_rate_hz == 0.5
@@ -132,7 +132,7 @@ def compose(overrides):
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
-    from snnctl.cli import CONF_DIR, build_spec, register_schemas
+    from snnctl.cli.app import CONF_DIR, build_spec, register_schemas
 
     register_schemas()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
@@ -176,7 +176,7 @@ def test_optional_fields_keep_their_type():
 def test_sigterm_saves_then_resume_equals_uninterrupted(tmp_path):
     args = ["steps=1500", "progress=none", "checkpoint_every=100", "plots=false",
             "plant.turbulence_rate_hz=1.0", "seed=3"]
-    proc = subprocess.Popen([sys.executable, "-m", "snnctl.cli", *args, "hydra.run.dir=cut"],
+    proc = subprocess.Popen([sys.executable, "-m", "snnctl.cli.app", *args, "hydra.run.dir=cut"],
                             cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     ckpt = tmp_path / "cut" / "checkpoint.pt"
@@ -200,7 +200,7 @@ def test_sigterm_saves_then_resume_equals_uninterrupted(tmp_path):
     for col in whole:
         if col != "decision_us":
             np.testing.assert_array_equal(cut[col], whole[col], err_msg=col)
-    from snnctl.checkpoint import load_checkpoint
+    from snnctl.runs.checkpoint import load_checkpoint
 
     a = load_checkpoint(tmp_path / "cut")["controller"]
     b = load_checkpoint(tmp_path / "whole")["controller"]
@@ -234,7 +234,7 @@ def test_sweep_2x2_writes_four_complete_folders(tmp_path, launcher):
 
 
 def test_preset_of_a_controller_is_its_config_dataclass_with_the_files_values():
-    from snnctl.cli import preset
+    from snnctl.cli.app import preset
     from snnctl.snn import BDMSNNConfig
 
     cfg = preset("controller", "bdm_snn_cartpole")

@@ -19,19 +19,17 @@ from scipy import stats
 
 from snnctl.controllers import RegionPolicyController
 from snnctl.envs import BallOnPlateEnv
-from snnctl.evaluation import (
+from snnctl.experiments.compare import GroupSummary, Stat, main, mean_ci, read_overrides, verdict
+from snnctl.experiments.plots import FIGURE_FILES, plot_run
+from snnctl.metrics import MetricsParams, compute_metrics, incomplete_metrics
+from snnctl.runs.files import (
     TRAJECTORY_COLUMNS,
-    MetricsParams,
-    compute_metrics,
     evaluate_run,
-    incomplete_metrics,
     read_metrics_json,
     read_trajectory_csv,
     write_metrics_json,
     write_trajectory_csv,
 )
-from snnctl.evaluation.compare import GroupSummary, Stat, main, mean_ci, read_overrides, verdict
-from snnctl.evaluation.plots import FIGURE_FILES, plot_run
 
 STEPS = 400
 """Steps per fixture run (8 s at 50 Hz): the evaluation window (last half) holds 200 samples."""

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from snnctl.envs.decision import (
+from snnctl.physics.decision import (
     FAR_NEG,
     FAR_POS,
     TARGET,
@@ -175,7 +175,7 @@ def test_reward_equals_its_definition_everywhere(params):
 def test_large_arrays_bin_as_searchsorted():
     """Past SEARCH_MAX_SIZE the bins come from threshold comparisons: the same as
     searchsorted, at every threshold, its neighbours, infinities and NaN."""
-    from snnctl.envs import decision as dp
+    from snnctl.physics import decision as dp
 
     t = dp._tables(P10)
     rng = np.random.default_rng(1)

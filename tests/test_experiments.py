@@ -22,10 +22,10 @@ import pytest
 from scipy import stats
 from test_cli import snnctl
 
-from snnctl.evaluation import curves
-from snnctl.evaluation.compare import main as compare_main
-from snnctl.evaluation.metrics import MetricsParams, compute_metrics
-from snnctl.evaluation.runfiles import read_metrics_json, read_trajectory_csv
+from snnctl.experiments import curves
+from snnctl.experiments.compare import main as compare_main
+from snnctl.metrics import MetricsParams, compute_metrics
+from snnctl.runs.files import read_metrics_json, read_trajectory_csv
 
 SMALL = ["steps=600", "eval.nperseg=256", "ppo.n_steps=128", "ppo.n_epochs=2",
          "progress=none", "plots=false", "hydra/launcher=basic"]
@@ -172,7 +172,7 @@ def test_a_failed_or_interrupted_run_is_missing_never_zero(sweeps, tmp_path):
         if job.is_dir() and job.name != "report":
             shutil.copytree(job, root / job.name)
     good = next(p for p in root.iterdir() if p.name.startswith("ppo_turbulent"))
-    from snnctl.cli import preset
+    from snnctl.cli.app import preset
     from snnctl.snn.config import BDMSNNConfig
     from snnctl.spec import RunSpec, TrainingSpec
 

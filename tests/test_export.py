@@ -12,7 +12,7 @@ the nodes with the same converter and calls nirtorch itself. Norse is not used: 
 ``torchvision`` requirement pulls a CUDA torch on this CPU-only machine.
 
 Trained networks: ``task=paper`` with 9 and 10 states and ``task=robust`` (the setting of
-``+experiment=train_robust``), a few thousand steps each through ``snnctl.runner.run``.
+``+experiment=train_robust``), a few thousand steps each through ``snnctl.runs.session.run``.
 """
 
 from __future__ import annotations
@@ -30,11 +30,13 @@ import snntorch.utils
 import torch
 from snntorch.import_nir import _nir_to_snntorch_module
 
-from snnctl import __version__, export, runner
-from snnctl.cli import preset
-from snnctl.envs import decision as dp
-from snnctl.envs.decision import DecisionParams
-from snnctl.evaluation.metrics import MetricsParams
+from snnctl import __version__
+from snnctl.cli.app import preset
+from snnctl.experiments import export
+from snnctl.metrics import MetricsParams
+from snnctl.physics import decision as dp
+from snnctl.physics.decision import DecisionParams
+from snnctl.runs import session as runner
 from snnctl.snn.bdm import BDMSNN, PROJECTIONS
 from snnctl.snn.config import BDMSNNConfig
 
@@ -278,8 +280,8 @@ def test_state_labels_of_the_paper_tasks():
 
 def test_integrate_and_fire_exports_as_if(tmp_path):
     """Without leak the neuron is NIR's IF; dv/dt = r I over dt_s is snnctl's v + I * dt."""
-    from snnctl.controllers.snn import BDMSNNController
-    from snnctl.envs.params import PlantParams
+    from snnctl.controllers.bdm_snn import BDMSNNController
+    from snnctl.physics.params import PlantParams
 
     config = BDMSNNConfig(leak_rate_per_step=0.0, backend="reference")
     ctrl = BDMSNNController(PlantParams(), DecisionParams(), config)

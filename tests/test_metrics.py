@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from snnctl.evaluation import metrics as mt
-from snnctl.evaluation.metrics import MetricsParams, compute_metrics
+from snnctl import metrics as mt
+from snnctl.metrics import MetricsParams, compute_metrics
 
 FS_HZ = 50.0
 NPERSEG = 512

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from snnctl import protocol as pr
 from snnctl.envs import PlantParams
-from snnctl.envs.observer import observer_init, observer_predict, observer_update
-from snnctl.hardware import protocol as pr
 from snnctl.hardware.emulator import EmulatorConfig, PlateEmulator
+from snnctl.physics.observer import observer_init, observer_predict, observer_update
 
 PLANT = PlantParams(init_pos_m=(0.04, -0.03), init_vel_m_s=(0.0, 0.0))
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from snnctl.envs import BallOnPlateEnv, PlantParams
-from snnctl.envs.physics import NoiseStreams, StepNoise, initial_state, plant_step
+from snnctl.physics.plant import NoiseStreams, StepNoise, initial_state, plant_step
 
 # A plate with every non-ideal term off: ideal servo, no delay, no noise, no friction.
 IDEAL = dict(servo_tau_s=0.0, servo_rate_rad_s=0.0, servo_deadband_rad=0.0, delay_steps=0,
@@ -162,7 +162,7 @@ def test_turbulence_impulse_statistics():
 
 
 def test_friction_map_is_smooth_seeded_and_bounded():
-    from snnctl.envs.physics import friction_map
+    from snnctl.physics.plant import friction_map
 
     p = PlantParams(friction_map_amplitude=0.5, friction_map_seed=7)
     fmap = friction_map(p)

@@ -13,15 +13,16 @@ import sys
 import numpy as np
 import pytest
 
+from snnctl.common.jit import UNAVAILABLE
 from snnctl.envs import BallOnPlateVectorEnv, PlantParams
-from snnctl.envs.compiled import PARALLEL_MIN_PLATES, numpy_twins
-from snnctl.envs.observer import (
+from snnctl.physics.compiled import PARALLEL_MIN_PLATES, numpy_twins
+from snnctl.physics.observer import (
     observer_init,
     observer_reset,
     observer_update,
     observer_update_reference,
 )
-from snnctl.envs.physics import (
+from snnctl.physics.plant import (
     NoiseStreams,
     StepNoise,
     initial_state,
@@ -30,7 +31,6 @@ from snnctl.envs.physics import (
     plant_step,
     plant_step_reference,
 )
-from snnctl.jit import UNAVAILABLE
 
 pytestmark = pytest.mark.skipif(UNAVAILABLE is not None, reason=f"no numba: {UNAVAILABLE}")
 
@@ -189,7 +189,7 @@ sys.modules["numba"] = None  # the import fails as on a platform without numba
 import numpy as np
 import gymnasium as gym
 import snnctl
-from snnctl import jit
+from snnctl.common import jit
 from snnctl.envs import ENV_ID
 assert jit.UNAVAILABLE is not None
 with warnings.catch_warnings(record=True) as caught:
@@ -227,7 +227,7 @@ def test_without_numba_the_numpy_twins_run_with_one_warning():
 def test_variants_prefer_the_faster_and_probe_the_other():
     """On a busy machine (threaded slower) the serial variant runs, the threaded one once every
     PROBE_EVERY calls; when the threaded one turns faster it takes over at its next probe."""
-    from snnctl.envs.compiled import PROBE_EVERY, Variants
+    from snnctl.physics.compiled import PROBE_EVERY, Variants
 
     v = Variants(serial="serial", threaded="threaded")
     cost = {"threaded": 1.0, "serial": 0.1}

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from test_runner import _Interrupter
 
-from snnctl import runner
-from snnctl.cli import preset
+from snnctl.cli.app import preset
 from snnctl.envs import BallOnPlateVectorEnv, DecisionParams, PlantParams
-from snnctl.evaluation.runfiles import CARTPOLE_COLUMNS, read_trajectory_csv
 from snnctl.plants import episode_ends
+from snnctl.runs import session as runner
+from snnctl.runs.files import CARTPOLE_COLUMNS, read_trajectory_csv
 from snnctl.snn import BDMSNNConfig
 from snnctl.tasks.cartpole import DEG, CartPoleParams, CartPoleTask, boxes, solved_at_episode
 
@@ -90,7 +90,7 @@ def test_the_bdm_snn_learns_to_balance_the_cartpole(tmp_path):
 
 
 def _interrupting_snn(spec, run_dir):
-    from snnctl.controllers.snn import BDMSNNController
+    from snnctl.controllers.bdm_snn import BDMSNNController
     return _Interrupter(BDMSNNController(spec.plant, spec.task, BDMSNNConfig(), seed=spec.seed),
                         at=333)
 
@@ -116,7 +116,7 @@ def test_plate_only_controllers_refuse_cartpole(tmp_path):
 
 
 def test_ppo_on_cartpole_is_scored_by_its_training_episodes(tmp_path):
-    from baselines.ppo import PPOConfig
+    from snnctl.baselines.ppo import PPOConfig
 
     cfg = PPOConfig(total_timesteps=2048, n_envs=4, n_steps=64, batch_size=128, n_epochs=2)
     m = runner.run(_cartpole_spec(controller="ppo", controller_config=None, ppo=cfg,

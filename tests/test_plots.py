@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from snnctl.evaluation import MetricsParams, compute_metrics, write_trajectory_csv
-from snnctl.evaluation.compare import main as compare_main
-from snnctl.evaluation.metrics import welch_psd
-from snnctl.evaluation.plots import figure_psd, plot_run, psd_for_plot
-from snnctl.evaluation.runfiles import TRAJECTORY_COLUMNS, write_metrics_json
+from snnctl.experiments.compare import main as compare_main
+from snnctl.experiments.plots import figure_psd, plot_run, psd_for_plot
+from snnctl.metrics import MetricsParams, compute_metrics, welch_psd
+from snnctl.runs.files import TRAJECTORY_COLUMNS, write_metrics_json, write_trajectory_csv
 
 N = 600
 PARAMS = MetricsParams(nperseg=256)
@@ -85,11 +84,11 @@ def _plate_run_folder(tmp_path, name="run"):
 
 
 def test_the_plot_worker_draws_the_same_figures_as_the_process(tmp_path):
-    from snnctl.evaluation.plot_worker import PlotJob, PlotWorker
+    from snnctl.runs.plot_worker import PlotJob, PlotWorker
 
     by_worker = _plate_run_folder(tmp_path, "worker")
     here = _plate_run_folder(tmp_path, "here")
-    from snnctl.evaluation.plots import FIGURE_FILES
+    from snnctl.experiments.plots import FIGURE_FILES
 
     worker = PlotWorker()
     proc = worker._proc
@@ -108,7 +107,7 @@ def test_the_plot_worker_draws_the_same_figures_as_the_process(tmp_path):
 def test_a_failed_plot_job_is_an_error_that_names_the_run(tmp_path):
     import pytest
 
-    from snnctl.evaluation.plot_worker import PlotJob, PlotWorker
+    from snnctl.runs.plot_worker import PlotJob, PlotWorker
 
     missing = tmp_path / "no_such_run"
     worker = PlotWorker()
@@ -124,7 +123,7 @@ def test_without_a_worker_the_job_runs_in_process_and_a_closed_worker_exits(tmp_
 
     import pytest
 
-    from snnctl.evaluation.plot_worker import PlotJob, PlotWorker, run_plot_job
+    from snnctl.runs.plot_worker import PlotJob, PlotWorker, run_plot_job
 
     with PlotWorker() as idle:                      # left without a job: stopped at once
         proc = idle._proc
@@ -150,7 +149,7 @@ def test_a_run_that_fails_stops_its_plot_worker(tmp_path, monkeypatch):
     """A run whose env cannot be made leaves no plot worker behind."""
     import pytest
 
-    from snnctl import runner
+    from snnctl.runs import session as runner
     from snnctl.spec import RunSpec
 
     started = []

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from baselines.ppo import (
+from snnctl.baselines.ppo import (
     MODEL_FILENAME,
     TB_DIRNAME,
     PlateVecEnv,

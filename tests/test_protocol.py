@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from snnctl.hardware import protocol as pr
+from snnctl import protocol as pr
 from snnctl.hardware.emulator import CORRUPTIONS, corrupt_line
 
 seq = st.integers(0, pr.SEQ_MODULO - 1)

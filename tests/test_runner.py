@@ -9,10 +9,11 @@ import signal
 import numpy as np
 import pytest
 
-from snnctl import checkpoint, runner
 from snnctl.envs import DecisionParams, PlantParams
-from snnctl.evaluation.metrics import MetricsParams, compute_metrics
-from snnctl.evaluation.runfiles import read_trajectory_csv
+from snnctl.metrics import MetricsParams, compute_metrics
+from snnctl.runs import checkpoint
+from snnctl.runs import session as runner
+from snnctl.runs.files import read_trajectory_csv
 
 METRICS = MetricsParams(nperseg=128)
 PLANT = PlantParams(turbulence_rate_hz=1.0)
@@ -51,7 +52,7 @@ class _Interrupter:
 
 
 def _snn(spec, run_dir):
-    from snnctl.controllers.snn import BDMSNNController
+    from snnctl.controllers.bdm_snn import BDMSNNController
     from snnctl.snn.config import BDMSNNConfig
 
     return _Interrupter(BDMSNNController(spec.plant, spec.task, BDMSNNConfig(), seed=spec.seed),
@@ -119,20 +120,20 @@ def test_resume_of_a_completed_run_is_refused(tmp_path):
 
 
 def _lqr_config():
-    from baselines.classical import LQRConfig
+    from snnctl.baselines.classical import LQRConfig
 
     return LQRConfig()
 
 
 def _pd_config():
-    from baselines.classical import PDConfig
+    from snnctl.baselines.classical import PDConfig
 
     return PDConfig()
 
 
 def test_comparison_over_real_runner_folders(tmp_path):
     """Run folders written by the real runner: the table equals the recomputed metrics."""
-    from snnctl.evaluation.compare import compare
+    from snnctl.experiments.compare import compare
 
     for name, cfg in (("lqr", _lqr_config()), ("pd", _pd_config())):
         for seed in (0, 1, 2):
@@ -161,12 +162,12 @@ def test_comparison_over_real_runner_folders(tmp_path):
 def test_every_controller_goes_through_the_same_runner_and_files(tmp_path, controller):
     """mode=ppo trains (a tiny budget here) then evaluates; every controller's run folder has
     the same files and metric keys."""
-    from snnctl.evaluation.metrics import REQUIRED_METRIC_KEYS
-    from snnctl.evaluation.runfiles import TRAJECTORY_COLUMNS
+    from snnctl.metrics import REQUIRED_METRIC_KEYS
+    from snnctl.runs.files import TRAJECTORY_COLUMNS
 
     cfg, ppo, mode = None, None, "sim"
     if controller == "ppo":
-        from baselines.ppo import PPOConfig
+        from snnctl.baselines.ppo import PPOConfig
 
         ppo, mode = PPOConfig(total_timesteps=2048), "ppo"
     elif controller == "lqr":

@@ -15,10 +15,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from snnctl import protocol as pr
 from snnctl.controllers import RegionPolicyController
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
 from snnctl.hardware import RigCalibration, SerialConfig, SerialLinkError, SerialPlateEnv
-from snnctl.hardware import protocol as pr
 from snnctl.hardware.emulator import EmulatorConfig, InProcessPort, PlateEmulator
 from snnctl.hardware.serial_env import PlateFaultError
 
@@ -600,7 +600,7 @@ def test_emulator_latency_jitter_and_disconnect_flags():
 
 
 def test_emulator_reality_gap_flags_set_its_own_plant():
-    from snnctl.hardware.emulator_cli import build_parser, plant_from_args
+    from snnctl.cli.emulator import build_parser, plant_from_args
 
     args = build_parser().parse_args(["--delay-steps", "2", "--friction-scale", "2",
                                       "--noise-scale", "3", "--plant", "servo_tau_s=0.05",
@@ -635,7 +635,7 @@ def test_pty_sim_trained_snn_brings_the_emulated_ball_into_the_target(tmp_path):
     (Measured over 50 training x start seeds in simulation with this recipe: the ball enters
     the target region in 98 % (the previous one-step reward baseline: 10 %), holds it for 1 s
     in 36 %, leaves the plate in 20 % — issue 3's learning figures set these rates.)"""
-    from snnctl.controllers.snn import BDMSNNController
+    from snnctl.controllers.bdm_snn import BDMSNNController
     from snnctl.snn.config import BDMSNNConfig
 
     far = PLANT.replace(init_pos_min_m=0.05)
@@ -708,7 +708,7 @@ def test_level_does_not_wait_for_ever_on_a_stalled_port():
     t0 = time.monotonic()
     assert link.level() is True
     waited = time.monotonic() - t0
-    from snnctl.hardware import protocol as pr
+    from snnctl import protocol as pr
     assert port.written[-1] == pr.LEVEL_LINE
     assert LEVEL_DRAIN_S <= waited < LEVEL_DRAIN_S + 5.0     # bounded, not a speed figure
 
@@ -768,9 +768,9 @@ def test_pty_silent_plate_through_the_runner_is_detected_in_time_and_keeps_every
     link statistics (resends, gaps by reason, the longest gap)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from snnctl import runner
-    from snnctl.evaluation.metrics import MetricsParams
-    from snnctl.evaluation.runfiles import read_trajectory_csv
+    from snnctl.metrics import MetricsParams
+    from snnctl.runs import session as runner
+    from snnctl.runs.files import read_trajectory_csv
 
     decided_at, failed_at = [], []
     step = SerialPlateEnv.step

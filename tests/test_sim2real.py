@@ -2,7 +2,7 @@
 
 The BDM-SNN controller is written elsewhere; these tests use a small spiking controller built
 from the same parts (``snnctl.snn.projections``, ``snnctl.snn.lif``) through the interface
-documented in :mod:`snnctl.hardware.sim2real`.
+documented in :mod:`snnctl.experiments.sim2real`.
 """
 
 import json
@@ -16,9 +16,9 @@ from torch import nn
 
 from snnctl.controllers.base import as_batch
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
-from snnctl.envs import decision as dp
+from snnctl.experiments import sim2real as s2r
 from snnctl.hardware import SerialConfig, SerialPlateEnv
-from snnctl.hardware import sim2real as s2r
+from snnctl.physics import decision as dp
 from snnctl.snn.lif import LIF, LIFParams
 from snnctl.snn.projections import EXCITATORY, INHIBITORY, Projection, make_mask
 
@@ -176,7 +176,7 @@ def test_transfer_against_the_emulator_with_a_reality_gap(tmp_path):
 def test_interface_with_the_bdm_snn_controller():
     """The real spiking controller: its projections are found and scaled by sign, its PM
     rates recorded per network, its learning switched (the interface this module relies on)."""
-    from snnctl.controllers.snn import BDMSNNController
+    from snnctl.controllers.bdm_snn import BDMSNNController
     from snnctl.snn import BDMSNNConfig
 
     ctl = BDMSNNController(PLANT, DEC, BDMSNNConfig(), seed=3)
@@ -220,10 +220,10 @@ servo, two command delays, 1.6x sensor noise, a lighter ball (inertia factor 0.5
 def test_the_robust_snn_trained_in_simulation_holds_an_emulated_plate_nobody_tuned_to(
         tmp_path):
     """task=robust trained in simulation (the recipe of +experiment=train_robust, shortened),
-    moved by ``python -m snnctl.hardware.sim2real`` to the emulator over a pty: calibrated,
+    moved by ``python -m snnctl.experiments.sim2real`` to the emulator over a pty: calibrated,
     then 1500 lock-step steps with R-STDP on; the last half in the target >= 80 %."""
-    from snnctl import runner
-    from snnctl.cli import preset
+    from snnctl.cli.app import preset
+    from snnctl.runs import session as runner
     from snnctl.snn import BDMSNNConfig
 
     spec = runner.RunSpec(seed=3, steps=20000, episode_steps=250,
@@ -232,7 +232,7 @@ def test_the_robust_snn_trained_in_simulation_holds_an_emulated_plate_nobody_tun
                           tb_scalar_every=0, progress="none", plots=False)
     runner.run(spec, tmp_path / "train")
     out = tmp_path / "s2r"
-    proc = subprocess.run([sys.executable, "-m", "snnctl.hardware.sim2real", "--checkpoint",
+    proc = subprocess.run([sys.executable, "-m", "snnctl.experiments.sim2real", "--checkpoint",
                            str(tmp_path / "train"), "--seed", "5", "--run-dir", str(out),
                            "--steps", "1500", "--emulate", ROBUST_GAP],
                           capture_output=True, text=True, timeout=600)

@@ -7,10 +7,10 @@ import pytest
 from conftest import drive
 
 from snnctl.controllers.base import Controller
-from snnctl.controllers.snn import BDMSNNController
+from snnctl.controllers.bdm_snn import BDMSNNController
 from snnctl.envs import BallOnPlateEnv, BallOnPlateVectorEnv, DecisionParams, PlantParams
-from snnctl.envs import decision as dp
-from snnctl.evaluation.metrics import time_to_target_s
+from snnctl.metrics import time_to_target_s
+from snnctl.physics import decision as dp
 from snnctl.snn import BDMSNNConfig
 
 
@@ -135,9 +135,9 @@ def test_tensorboard_raster_is_the_latest_decision_though_few_are_recorded(task,
     """The run logger has the controller record spikes only on the steps just before a raster
     is logged (the controller's decision period), and the raster it logs is the one that
     recording every decision would give."""
-    from snnctl.cli import preset
+    from snnctl.cli.app import preset
+    from snnctl.runs.tensorboard import RunLogger
     from snnctl.spec import RunSpec
-    from snnctl.tblog import RunLogger
 
     decision = preset("task", task)
     env = BallOnPlateVectorEnv(num_envs=1, decision=decision)

@@ -34,11 +34,11 @@ def _run(tool: str, args: list[str], cwd: Path) -> subprocess.CompletedProcess[s
 def _project_copy(dest: Path, *, unused_import: bool = False,
                   wrong_return: bool = False) -> Path:
     """A project in ``dest``: the project's ``pyproject.toml`` and the checked packages
-    (``snnctl``, ``baselines``), ``snnctl`` holding a copy of :data:`MODULE`, with an unused
+    (``snnctl``, ``snnctl.baselines``), ``snnctl`` holding a copy of :data:`MODULE`, with an unused
     import and/or a function returning the wrong type put in when asked."""
     dest.mkdir()
     shutil.copy(ROOT / "pyproject.toml", dest / "pyproject.toml")
-    for pkg in ("snnctl", "baselines"):
+    for pkg in ("snnctl", "snnctl.baselines"):
         (dest / pkg).mkdir()
         (dest / pkg / "__init__.py").write_text('"""A copy for the static checks\' test."""\n')
     text = MODULE.read_text(encoding="utf-8")

@@ -9,13 +9,13 @@ import pytest
 import torch
 from conftest import drive
 
-from snnctl.cli import preset
-from snnctl.controllers.snn import BDMSNNController
+from snnctl.cli.app import preset
+from snnctl.controllers.bdm_snn import BDMSNNController
 from snnctl.envs import BallOnPlateEnv, BallOnPlateVectorEnv, PlantParams
-from snnctl.envs import decision as dp
-from snnctl.envs.observer import command_model_init, command_model_step, predict_ahead
-from snnctl.envs.physics import StepNoise, initial_state, plant_step
-from snnctl.evaluation.metrics import time_to_target_s
+from snnctl.metrics import time_to_target_s
+from snnctl.physics import decision as dp
+from snnctl.physics.observer import command_model_init, command_model_step, predict_ahead
+from snnctl.physics.plant import StepNoise, initial_state, plant_step
 from snnctl.snn import BDMSNNConfig
 from snnctl.tasks.plate import PlateTask
 

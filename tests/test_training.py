@@ -1,5 +1,6 @@
-"""Training before scoring (snnctl.training): snapshots equal trainings of their budget, the
-cache trains once, an interrupted training resumes, a failed one leaves nothing behind."""
+"""Training before scoring (snnctl.experiments.training): snapshots equal trainings of their
+budget, the cache trains once, an interrupted training resumes, a failed one leaves
+nothing behind."""
 
 from __future__ import annotations
 
@@ -12,9 +13,11 @@ import numpy as np
 import pytest
 import torch
 
-from snnctl import checkpoint, runner, training
 from snnctl.envs import DecisionParams, PlantParams
-from snnctl.evaluation.metrics import MetricsParams
+from snnctl.experiments import training
+from snnctl.metrics import MetricsParams
+from snnctl.runs import checkpoint
+from snnctl.runs import session as runner
 from snnctl.snn.config import BDMSNNConfig
 from snnctl.spec import RunSpec, TrainingSpec
 
@@ -123,7 +126,7 @@ class _Stopper:
 
 def _stopping(error: bool):
     def factory(s, run_dir):
-        from snnctl.controllers.snn import BDMSNNController
+        from snnctl.controllers.bdm_snn import BDMSNNController
 
         return _Stopper(BDMSNNController(s.plant, s.task, s.controller_config, seed=s.seed),
                         at=450, error=error)
@@ -167,7 +170,7 @@ def test_a_failed_training_records_nothing_and_the_run_writes_no_metrics(tmp_pat
 
 
 def test_ppo_snapshot_is_the_model_of_a_training_with_that_budget(tmp_path):
-    from baselines.ppo import PPOConfig, PPOController, train_ppo
+    from snnctl.baselines.ppo import PPOConfig, PPOController, train_ppo
 
     config = PPOConfig(total_timesteps=2048, n_envs=4, n_steps=256, batch_size=256,
                        n_epochs=2, train_episode_steps=300, seed=3)

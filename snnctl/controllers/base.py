@@ -13,9 +13,9 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..envs import decision as dp
-from ..envs.params import PlantParams
-from ..tasks.plate import as_batch
+from snnctl.physics import decision as dp
+from snnctl.physics.params import PlantParams
+from snnctl.tasks.plate import as_batch
 
 
 @runtime_checkable
@@ -46,7 +46,7 @@ class RegionPolicyController:
     """A fixed (non-learning) policy over the per-axis discrete states.
 
     Each axis takes the action ``policy[state]`` and the decoder's tilt magnitude of the
-    state's region. With the default policy (:func:`snnctl.envs.decision.correct_action`) this
+    state's region. With the default policy (:func:`snnctl.physics.decision.correct_action`) this
     is the hand-written reference of what the SNN should learn.
     """
 

@@ -1,11 +1,18 @@
 """Simulated ball-on-plate: parameters, the one physics step, observers, the decision problem
 and the Gymnasium environments."""
 
-from .ball_on_plate import BallOnPlateEnv, BallOnPlateVectorEnv, PlateBatch, make_params
-from .decision import DecisionParams, axis_reward, decode_action, discretise
-from .observer import ObserverState, observer_init, observer_update
-from .params import PlantParams
-from .physics import NoiseStreams, PlantState, StepNoise, initial_state, measure, plant_step
+from snnctl.envs.ball_on_plate import BallOnPlateEnv, BallOnPlateVectorEnv, PlateBatch, make_params
+from snnctl.physics.decision import DecisionParams, axis_reward, decode_action, discretise
+from snnctl.physics.observer import ObserverState, observer_init, observer_update
+from snnctl.physics.params import PlantParams
+from snnctl.physics.plant import (
+    NoiseStreams,
+    PlantState,
+    StepNoise,
+    initial_state,
+    measure,
+    plant_step,
+)
 
 ENV_ID = "snnctl/BallOnPlate-v0"
 

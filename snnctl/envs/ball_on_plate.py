@@ -1,7 +1,7 @@
 """Gymnasium environments of the simulated ball-on-plate: one plate, and N plates at once.
 
 Both are thin wrappers around :class:`PlateBatch`, which owns the state of B plates and calls
-the one physics step (:func:`snnctl.envs.physics.plant_step`), the one observer and the one
+the one physics step (:func:`snnctl.physics.plant.plant_step`), the one observer and the one
 decision problem. The single env is a batch of one.
 """
 
@@ -15,12 +15,18 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
-from . import decision as dp
-from . import kernels as kn
-from .compiled import PARALLEL_MIN_PLATES, kernels_ready, run_kernel
-from .observer import ObserverState, observer_constants, observer_init, observer_update
-from .params import PlantParams
-from .physics import (
+from snnctl.envs.render import render_plate
+from snnctl.physics import decision as dp
+from snnctl.physics import kernels as kn
+from snnctl.physics.compiled import PARALLEL_MIN_PLATES, kernels_ready, run_kernel
+from snnctl.physics.observer import (
+    ObserverState,
+    observer_constants,
+    observer_init,
+    observer_update,
+)
+from snnctl.physics.params import PlantParams
+from snnctl.physics.plant import (
     NoiseStreams,
     PlantState,
     StepNoise,
@@ -30,7 +36,6 @@ from .physics import (
     plant_constants,
     plant_step,
 )
-from .render import render_plate
 
 DEFAULT_MAX_EPISODE_STEPS = 5000
 """Episode length: 5000 control periods (100 s at 50 Hz), as in the paper."""
@@ -253,7 +258,7 @@ class BallOnPlateEnv(gym.Env):
 
     ## Rewards
     The sum over the two axes of the paper's shaped per-axis reward
-    (:mod:`snnctl.envs.decision`): +reward_target in the target region, +reward_toward when the
+    (:mod:`snnctl.physics.decision`): +reward_target in the target region, +reward_toward when the
     error shrank, -penalty_away_near/-penalty_away_far when it did not, -penalty_fail when the
     ball leaves the movement space. ``info["axis_reward"]`` gives the per-axis values.
 
@@ -267,7 +272,7 @@ class BallOnPlateEnv(gym.Env):
 
     ## Arguments
     Any :class:`~snnctl.envs.PlantParams` field and any
-    :class:`~snnctl.envs.decision.DecisionParams` field as a keyword, e.g.
+    :class:`~snnctl.physics.decision.DecisionParams` field as a keyword, e.g.
     ``gymnasium.make("snnctl/BallOnPlate-v0", delay_steps=2, observer="lowpass")``, or
     ``params=PlantParams(...)`` / ``decision=DecisionParams(...)`` objects;
     ``render_mode="rgb_array"`` draws the plate from above.
@@ -308,14 +313,14 @@ class BallOnPlateEnv(gym.Env):
     def get_state(self) -> dict[str, Any]:
         """Everything needed to continue this env bit for bit, as plain data (a snapshot:
         tensors, ints, dicts; :mod:`snnctl.envs.state_io`)."""
-        from .state_io import plate_batch_to_data
+        from snnctl.envs.state_io import plate_batch_to_data
 
         return {"batch": plate_batch_to_data(self.batch), "needs_reset": self._needs_reset}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore :meth:`get_state`; the env's ``np_random`` becomes the plate's stream.
         A state that does not fit this env (one plate, its parameters) is a ``ValueError``."""
-        from .state_io import plate_batch_from_data
+        from snnctl.envs.state_io import plate_batch_from_data
 
         if not isinstance(state, dict) or set(state) != {"batch", "needs_reset"} \
                 or not isinstance(state["needs_reset"], bool):

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
-from .state_io import generator_from_data, generator_to_data
+from snnctl.envs.state_io import generator_from_data, generator_to_data
 
 STATE_KEYS = ("state", "steps_beyond_terminated", "elapsed_steps", "np_random")
 """Keys of :meth:`CartPoleRun.get_state`."""

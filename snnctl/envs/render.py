@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .decision import DecisionParams
+from snnctl.physics.decision import DecisionParams
 
 RENDER_SIZE_PX = 256
 """Width and height of the rendered image."""

@@ -1,7 +1,7 @@
 """The simulated plates' state as plain data: :class:`PlateBatch` <-> a dict of tensors.
 
-A checkpoint holds the env's state as plain data (:mod:`snnctl.plaindata`), so that loading it
-runs no code from the file. :func:`plate_batch_to_data` reads every attribute of a
+A checkpoint holds the env's state as plain data (:mod:`snnctl.common.plaindata`), so that
+loading it runs no code from the file. :func:`plate_batch_to_data` reads every attribute of a
 :class:`PlateBatch` that changes as the plates run (plant and observer state, the last
 measurement, error and command, step counts, and the noise streams: each plate's generator as
 its ``bit_generator.state`` and the buffered draws); :func:`plate_batch_from_data` builds a
@@ -21,11 +21,11 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from . import decision as dp
-from .ball_on_plate import PlateBatch
-from .observer import ObserverState
-from .params import PlantParams
-from .physics import PlantState
+from snnctl.envs.ball_on_plate import PlateBatch
+from snnctl.physics import decision as dp
+from snnctl.physics.observer import ObserverState
+from snnctl.physics.params import PlantParams
+from snnctl.physics.plant import PlantState
 
 BIT_GENERATORS = {cls.__name__: cls for cls in (np.random.PCG64, np.random.PCG64DXSM,
                                                 np.random.MT19937, np.random.Philox,
@@ -36,7 +36,7 @@ ARRAYS = ("pos_meas", "prev_error", "last_cmd", "steps")
 KEYS = ("batch", "state", "obs_state", *ARRAYS, "noise")
 """Keys of :func:`plate_batch_to_data`'s dict."""
 NOISE_KEYS = ("block", "generators", "meas", "kick", "index")
-"""Keys of its ``"noise"`` entry (:class:`snnctl.envs.physics.NoiseStreams`)."""
+"""Keys of its ``"noise"`` entry (:class:`snnctl.physics.plant.NoiseStreams`)."""
 
 
 def plate_batch_to_data(batch: PlateBatch) -> dict[str, Any]:

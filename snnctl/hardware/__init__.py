@@ -5,10 +5,10 @@ The runner needs :class:`SerialConfig`, :class:`SerialPlateEnv` and
 ``LinkStats.as_dict()`` (via :meth:`SerialPlateEnv.link_stats`).
 """
 
-from .config import RIG_PRESETS, TIMINGS, RigCalibration, SerialConfig
-from .link import PlateFaultError, PlateLink, SerialLinkError
-from .protocol import LinkStats, ParseError, Reject, encode, parse_line, try_parse
-from .serial_env import SerialPlateEnv
+from snnctl.hardware.config import RIG_PRESETS, TIMINGS, RigCalibration, SerialConfig
+from snnctl.hardware.link import PlateFaultError, PlateLink, SerialLinkError
+from snnctl.hardware.serial_env import SerialPlateEnv
+from snnctl.protocol import LinkStats, ParseError, Reject, encode, parse_line, try_parse
 
 __all__ = [
     "RIG_PRESETS", "TIMINGS", "RigCalibration", "SerialConfig", "LinkStats", "ParseError",

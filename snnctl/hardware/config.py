@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from .protocol import URAD_PER_RAD
+from snnctl.protocol import URAD_PER_RAD
 
 TIMINGS = ("lockstep", "streaming")
 

@@ -3,7 +3,7 @@
 Run ``snnctl-emulator [flags]`` or ``python -m snnctl.hardware.emulator [flags]``. It creates
 a pseudo-terminal, prints the path of its slave end as the first line on stdout (open it as
 ``serial.url=/dev/pts/N``) and runs the simulator's physics
-(:func:`snnctl.envs.physics.plant_step`) with its *own* :class:`~snnctl.envs.PlantParams`,
+(:func:`snnctl.physics.plant.plant_step`) with its *own* :class:`~snnctl.envs.PlantParams`,
 which may differ from the host's (a reality gap: ``--delay-steps 2 --friction-scale 2
 --noise-scale 3``, or any field with ``--plant name=value``).
 
@@ -46,9 +46,9 @@ from typing import Any
 
 import numpy as np
 
-from ..envs.params import PlantParams
-from ..envs.physics import NoiseStreams, initial_state, measure, plant_step
-from . import protocol as pr
+from snnctl import protocol as pr
+from snnctl.physics.params import PlantParams
+from snnctl.physics.plant import NoiseStreams, initial_state, measure, plant_step
 
 MODES = ("lockstep", "realtime")
 WATCHDOG_S = 0.5
@@ -397,8 +397,8 @@ class InProcessPort:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``snnctl-emulator`` (:func:`snnctl.hardware.emulator_cli.main`)."""
-    from .emulator_cli import main as cli_main
+    """``snnctl-emulator`` (:func:`snnctl.cli.emulator.main`)."""
+    from snnctl.cli.emulator import main as cli_main
     return cli_main(argv)
 
 

@@ -13,8 +13,8 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any, TypeGuard, TypeVar
 
-from . import protocol as pr
-from .config import SerialConfig
+from snnctl import protocol as pr
+from snnctl.hardware.config import SerialConfig
 
 log = logging.getLogger("snnctl.hardware.serial_env")
 

@@ -2,8 +2,8 @@
 
 The paper's "isomorphic I/O": the same observation and action spaces as
 :class:`snnctl.envs.BallOnPlateEnv`, the same velocity observer
-(:mod:`snnctl.envs.observer`) and the same decision problem and reward
-(:mod:`snnctl.envs.decision`), so any controller runs unchanged. The port is opened with
+(:mod:`snnctl.physics.observer`) and the same decision problem and reward
+(:mod:`snnctl.physics.decision`), so any controller runs unchanged. The port is opened with
 ``serial.serial_for_url(url)``: a device path, ``loop://``, ``socket://host:port`` or a
 pseudo-terminal. Faults are handled as ``shared/spec/protocol.md`` (revision 1.1) says:
 
@@ -16,7 +16,7 @@ pseudo-terminal. Faults are handled as ``shared/spec/protocol.md`` (revision 1.1
   what was missing, for how long and after how many resends;
 * streaming: a sample that does not come within ``gap_wait_periods`` control periods of the
   step's CMD is a gap: the observer predicts the step's observation from the commands sent
-  (:func:`~snnctl.envs.observer.observer_predict`), ``info["predicted"]`` is True (learners
+  (:func:`~snnctl.physics.observer.observer_predict`), ``info["predicted"]`` is True (learners
   skip such steps) and the gap is counted; ``link_timeout_s`` without an accepted sample is
   a dead link, as in lock-step;
 * touch = 0 for longer than ``touch_lost_s`` (plate clock): the episode ends as a failure
@@ -50,14 +50,11 @@ from typing import Any, Literal, overload
 import gymnasium as gym
 import numpy as np
 
-from ..envs import decision as dp
-from ..envs.ball_on_plate import OBS_POS_BOUND_FACTOR, OBS_VEL_BOUND_M_S, _spaces, make_params
-from ..envs.observer import ObserverState, observer_init, observer_predict, observer_update
-from ..envs.params import PlantParams
-from ..io import atomic_write_json
-from . import protocol as pr
-from .config import SerialConfig
-from .link import (
+from snnctl import protocol as pr
+from snnctl.common.io import atomic_write_json
+from snnctl.envs.ball_on_plate import OBS_POS_BOUND_FACTOR, OBS_VEL_BOUND_M_S, _spaces, make_params
+from snnctl.hardware.config import SerialConfig
+from snnctl.hardware.link import (
     NO_SAMPLE,
     RECORD_FIELDS,
     US_PER_S,
@@ -66,6 +63,9 @@ from .link import (
     SerialLinkError,
     _open_port,
 )
+from snnctl.physics import decision as dp
+from snnctl.physics.observer import ObserverState, observer_init, observer_predict, observer_update
+from snnctl.physics.params import PlantParams
 
 log = logging.getLogger(__name__)
 

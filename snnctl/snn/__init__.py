@@ -1,12 +1,20 @@
 """The spiking BDM-SNN: LIF neurons, masked signed projections, the network, its backends and
 the R-STDP rules."""
 
-from .bdm import BDMSNN, POPULATIONS, PROJECTIONS, Decision, PopulationSpec, ProjectionSpec, Traces
-from .config import BDMSNNConfig
-from .lif import LIF, LIFParams, LIFState, lif_closed_form, lif_init, lif_step
-from .plasticity import TraceParams
-from .projections import PlasticProjection, Projection, make_mask
-from .rstdp import BraincogRSTDP, RSTDPRule, SnnctlRSTDP, make_rule
+from snnctl.snn.bdm import (
+    BDMSNN,
+    POPULATIONS,
+    PROJECTIONS,
+    Decision,
+    PopulationSpec,
+    ProjectionSpec,
+    Traces,
+)
+from snnctl.snn.config import BDMSNNConfig
+from snnctl.snn.lif import LIF, LIFParams, LIFState, lif_closed_form, lif_init, lif_step
+from snnctl.snn.plasticity import TraceParams
+from snnctl.snn.projections import PlasticProjection, Projection, make_mask
+from snnctl.snn.rstdp import BraincogRSTDP, RSTDPRule, SnnctlRSTDP, make_rule
 
 __all__ = [
     "BDMSNN", "Decision", "POPULATIONS", "PROJECTIONS", "PopulationSpec", "ProjectionSpec",

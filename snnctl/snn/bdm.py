@@ -50,13 +50,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from .config import BDMSNNConfig
-from .lif import LIF
-from .nograd import no_grad
-from .noise import mix_seed
-from .plasticity import TraceParams
-from .projections import EXCITATORY, INHIBITORY, PlasticProjection, Projection, make_mask
-from .typed import ModuleMap, buffers
+from snnctl.snn.config import BDMSNNConfig
+from snnctl.snn.lif import LIF
+from snnctl.snn.nograd import no_grad
+from snnctl.snn.noise import mix_seed
+from snnctl.snn.plasticity import TraceParams
+from snnctl.snn.projections import EXCITATORY, INHIBITORY, PlasticProjection, Projection, make_mask
+from snnctl.snn.typed import ModuleMap, buffers
 
 Seeds = Sequence[int] | np.ndarray | torch.Tensor
 """(B,) integer seeds of B networks: a sequence, an array or a tensor."""
@@ -244,7 +244,7 @@ class BDMSNN(nn.Module):
         self.register_buffer("visits", torch.zeros(0))
         self.register_buffer("noise_pos", torch.zeros(0, dtype=torch.int64))
         self.register_buffer("seeds", torch.zeros(0, dtype=torch.int64))
-        from .backends import select_backend
+        from snnctl.snn.backends import select_backend
         self.backend = select_backend(config.backend, self)
         """The backend that simulates the decisions (``backend.name``)."""
         self.resize(batch, seeds)
@@ -303,7 +303,7 @@ class BDMSNN(nn.Module):
         self._w_key, self._w_cache, self._checked = (), None, (torch.zeros(0), -1)
         self.__dict__.pop("_watch", None)
         self.dtype = self.bias.dtype
-        from .backends import select_backend
+        from snnctl.snn.backends import select_backend
         self.backend = select_backend(self.config.backend, self)   # re-checked for the new
         return out                                                 # dtype / device
 

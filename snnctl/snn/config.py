@@ -14,7 +14,7 @@ import warnings
 from dataclasses import dataclass
 from typing import Any
 
-from .lif import LIFParams
+from snnctl.snn.lif import LIFParams
 
 RULES = ("snnctl", "braincog")
 READOUTS = ("first_spike", "count")
@@ -211,7 +211,7 @@ class BDMSNNConfig:
         if not isinstance(self.learn, bool):
             raise ValueError(f"learn={self.learn!r} must be a bool")
         self._map_deprecated()
-        from .backends import registered
+        from snnctl.snn.backends import registered
         if self.backend not in registered():
             raise ValueError(f"backend={self.backend!r} is not registered; registered: "
                              f"{registered()}")

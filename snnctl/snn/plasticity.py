@@ -2,7 +2,7 @@
 
 Each function is one arithmetic expression over its arguments, written with operators only,
 so that the same function runs on torch tensors (the ``reference`` backend, batched), NumPy
-arrays, and, compiled by numba (:func:`snnctl.jit.inline`), on scalars inside the ``numba``
+arrays, and, compiled by numba (:func:`snnctl.common.jit.inline`), on scalars inside the ``numba``
 backend's kernels. Every backend therefore performs the same floating-point operations in the
 same order: their numbers agree bit for bit when the operands have the same precision. The
 constants (decays, amplitudes, rates) are passed in the network's dtype.
@@ -97,7 +97,7 @@ def decision_stdp(arrival: torch.Tensor, post: torch.Tensor, running: torch.Tens
     Returns:
         (B, S) d: sum over the running steps t of elig_decay^(steps-1-t) * stdp[t].
     """
-    from .lif import scalars
+    from snnctl.snn.lif import scalars
     k = scalars((params.pre_decay, params.post_decay, params.a_plus, params.a_minus,
                  params.elig_decay), post.dtype, post.device)
     x_pre = torch.zeros_like(post[0])

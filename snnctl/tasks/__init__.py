@@ -82,11 +82,11 @@ class Task(Protocol):
 
 def make_task(plant: Any, params: Any) -> Task:
     """The task of a run: its task config ``params`` (a plate's
-    :class:`~snnctl.envs.decision.DecisionParams` with its ``plant``, or
+    :class:`~snnctl.physics.decision.DecisionParams` with its ``plant``, or
     :class:`~snnctl.tasks.cartpole.CartPoleParams`)."""
-    from ..envs.decision import DecisionParams
-    from .cartpole import CartPoleParams, CartPoleTask
-    from .plate import PlateTask
+    from snnctl.physics.decision import DecisionParams
+    from snnctl.tasks.cartpole import CartPoleParams, CartPoleTask
+    from snnctl.tasks.plate import PlateTask
 
     if isinstance(params, DecisionParams):
         return PlateTask(plant, params)

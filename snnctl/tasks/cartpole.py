@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from . import observation_batch
+from snnctl.tasks import observation_batch
 
 DEG = math.pi / 180.0
 """Radians per degree (Barto et al. give their box edges in degrees)."""

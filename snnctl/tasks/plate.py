@@ -1,5 +1,5 @@
 """The ball-on-plate task: one network per axis, the decision problem of
-:mod:`snnctl.envs.decision` (``task=paper``: the paper's regions, ``task=robust``: the
+:mod:`snnctl.physics.decision` (``task=paper``: the paper's regions, ``task=robust``: the
 sliding variable, graded tilts, the Smith predictor, a potential-based reward, holds)."""
 
 from __future__ import annotations
@@ -9,10 +9,15 @@ from typing import Any
 
 import numpy as np
 
-from ..envs import decision as dp
-from ..envs.observer import CommandModel, command_model_init, command_model_step, predict_ahead
-from ..envs.params import PlantParams
-from . import observation_batch
+from snnctl.physics import decision as dp
+from snnctl.physics.observer import (
+    CommandModel,
+    command_model_init,
+    command_model_step,
+    predict_ahead,
+)
+from snnctl.physics.params import PlantParams
+from snnctl.tasks import observation_batch
 
 AXES = 2
 """Networks per plate (x, y)."""
@@ -26,12 +31,12 @@ def as_batch(obs: np.ndarray) -> np.ndarray:
 
 
 class PlateTask:
-    """The plate's per-axis decision problem for B plates (see :mod:`snnctl.envs.decision`).
+    """The plate's per-axis decision problem for B plates (see :mod:`snnctl.physics.decision`).
 
     Encoding: each axis' error e = position - target and observed velocity v (predicted over
     the command delay when ``decision.predict_delay``) become a state by
-    :func:`~snnctl.envs.decision.discretise`. Decoding: the tilt of the action in its state
-    (:func:`~snnctl.envs.decision.decode_action`) as a fraction of ``max_tilt_rad``. Reward:
+    :func:`~snnctl.physics.decision.discretise`. Decoding: the tilt of the action in its state
+    (:func:`~snnctl.physics.decision.decode_action`) as a fraction of ``max_tilt_rad``. Reward:
     the env's per-axis reward (``reward="paper"``) or the potential-based one.
     """
 

@@ -17,7 +17,7 @@ registered, or a backend that cannot run the network (``numba`` without numba, o
 float64 or non-CPU network), is a ``ValueError`` saying why - never a silent fallback.
 
 A new backend registers itself with :func:`register_backend` (the ``register_controller``
-idiom of :mod:`snnctl.runner`).
+idiom of :mod:`snnctl.runs.session`).
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 import torch
 
 if TYPE_CHECKING:
-    from ..bdm import BDMSNN, Decision, Traces
-    from ..rstdp import RSTDPRule
+    from snnctl.snn.bdm import BDMSNN, Decision, Traces
+    from snnctl.snn.rstdp import RSTDPRule
 
 log = logging.getLogger("snnctl")
 
@@ -123,8 +123,8 @@ def _register_builtin() -> None:
     if _BUILTIN:
         return
     _BUILTIN.append(True)
-    from . import numba as numba_backend
-    from . import reference
+    from snnctl.snn.backends import numba as numba_backend
+    from snnctl.snn.backends import reference
 
     register_backend("reference", reference.ReferenceBackend, lambda net: None)
     register_backend("numba", numba_backend.NumbaBackend, numba_backend.unavailable)

@@ -32,21 +32,21 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 import torch
 
-from ... import jit
-from .. import plasticity as pl
-from ..bdm import INPUT_POPULATION, NOISE_POPULATION, READOUT_POPULATION, Decision, Traces
-from ..noise import noise_table
-from ..typed import buffers
-from .numba_kernels import (
+from snnctl.common import jit
+from snnctl.snn import plasticity as pl
+from snnctl.snn.backends.numba_kernels import (
     _release,
     _settle_release,
     reach_steps,
 )
-from .numba_lanes import decide, decide_parallel
+from snnctl.snn.backends.numba_lanes import decide, decide_parallel
+from snnctl.snn.bdm import INPUT_POPULATION, NOISE_POPULATION, READOUT_POPULATION, Decision, Traces
+from snnctl.snn.noise import noise_table
+from snnctl.snn.typed import buffers
 
 if TYPE_CHECKING:
-    from ..bdm import BDMSNN
-    from ..rstdp import RSTDPRule
+    from snnctl.snn.bdm import BDMSNN
+    from snnctl.snn.rstdp import RSTDPRule
 
 PARALLEL_MIN_BATCH = 512
 """From this many networks on, a decision runs on several threads."""

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ... import jit
-from .. import plasticity as pl
-from ..lif import membrane_step
+from snnctl.common import jit
+from snnctl.snn import plasticity as pl
+from snnctl.snn.lif import membrane_step
 
 _membrane_step = jit.inline(membrane_step)
 _trace_step = jit.inline(pl.trace_step)

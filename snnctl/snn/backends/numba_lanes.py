@@ -35,8 +35,8 @@ import math
 
 import numpy as np
 
-from ... import jit
-from .numba_kernels import (
+from snnctl.common import jit
+from snnctl.snn.backends.numba_kernels import (
     _check_shapes,
     _eligibility_carry,
     _membrane_step,

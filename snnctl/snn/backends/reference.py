@@ -12,14 +12,14 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
-from .. import plasticity as pl
-from ..bdm import INPUT_POPULATION, NOISE_POPULATION, READOUT_POPULATION, Decision, Traces
-from ..lif import LIFState, lif_step, scalars
-from ..noise import NOISE_TABLE_SIZE, noise_table
+from snnctl.snn import plasticity as pl
+from snnctl.snn.bdm import INPUT_POPULATION, NOISE_POPULATION, READOUT_POPULATION, Decision, Traces
+from snnctl.snn.lif import LIFState, lif_step, scalars
+from snnctl.snn.noise import NOISE_TABLE_SIZE, noise_table
 
 if TYPE_CHECKING:
-    from ..bdm import BDMSNN
-    from ..rstdp import RSTDPRule
+    from snnctl.snn.bdm import BDMSNN
+    from snnctl.snn.rstdp import RSTDPRule
 
 
 def _t(x: Any, dtype: torch.dtype, like: torch.Tensor) -> torch.Tensor:

@@ -1,5 +1,0 @@
-# PD on measured position and observed velocity (baselines.classical.PDConfig).
-defaults:
-  - pd_schema
-  - _self_
-name: pd

@@ -1,5 +1,0 @@
-# PPO hyperparameters (baselines.ppo_config.PPOConfig): SB3 defaults where they serve, tuned
-# values documented in baselines/ppo_config.py.
-defaults:
-  - ppo_schema
-  - _self_

@@ -1,0 +1,375 @@
+"""The BDM-SNN controller: one spiking basal-ganglia network per axis and plate (per
+network of a :class:`~snnctl.tasks.Task`), learning online by R-STDP from the task's reward.
+
+Encoding and decoding are the task's (:class:`~snnctl.tasks.plate.PlateTask` by default:
+each axis' error and velocity become a state of :mod:`snnctl.physics.decision`, an action a tilt
+as a fraction of ``max_tilt_rad``). All N*B networks (row = N*plate + network; x then y on
+the plate) run in one batched network call; network row k has seed ``seed + k``.
+
+Learning: the reward of each step (the env's per-axis reward, or the task's potential-based
+reward once the next observation is seen) is summed over a decision's hold with the critic's
+discount per step and delivered before the next decision, with the factor gamma^k of the
+next state's value (semi-MDP credit; k = 1 without holds). A step whose ``info["t_s"]`` is 0
+is the first observation of a new episode (a vector env's autoreset), not the outcome of an
+action, and a step observed through a serial-line gap (``info["predicted"]``) is a
+prediction: neither teaches anything. A terminated episode's reward is delivered at once
+with V(s') = 0 and its networks' eligibility and dopamine are cleared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from snnctl.common.io import atomic_torch_save
+from snnctl.physics import decision as dp
+from snnctl.physics.params import PlantParams
+from snnctl.snn.bdm import BDMSNN, Decision
+from snnctl.snn.config import BDMSNNConfig
+from snnctl.snn.nograd import no_grad
+from snnctl.snn.rstdp import make_rule
+from snnctl.tasks import Task, make_task
+
+RUN_ONLY_FIELDS = ("backend", "learn")
+"""Config fields that say how the networks run, not what they are: a checkpoint loads into a
+controller whose value differs (``learn=false`` evaluates frozen weights)."""
+
+
+def _differing(current: dict[str, Any], saved: dict[str, Any], cls: type) -> list[str]:
+    """Fields where ``saved`` (read as this version reads ``cls``: deprecated fields mapped,
+    absent fields their defaults) differs from ``current``; unknown saved fields too."""
+    unknown = sorted(set(saved) - set(current))
+    if unknown:
+        return unknown
+    normal = dataclasses.asdict(cls(**saved))
+    return sorted(k for k in current if _plain(current[k]) != _plain(normal[k]))
+
+
+def _plain(v: Any) -> Any:
+    return list(v) if isinstance(v, (tuple, list)) else v
+
+
+def checkpoint_config(state: Mapping[str, Any], config: BDMSNNConfig
+                      ) -> tuple[BDMSNNConfig, list[str]]:
+    """The config a controller must have to load ``state`` (a :meth:`BDMSNNController.
+    state_dict`): the saved one with this run's fields of :data:`RUN_ONLY_FIELDS`; and the
+    other fields in which ``config`` differs from it."""
+    saved = dict(state["config"])
+    current = dataclasses.asdict(config)
+    differ = [k for k in _differing(current, saved, BDMSNNConfig) if k not in RUN_ONLY_FIELDS]
+    known = {k: v for k, v in saved.items() if k in current}
+    merged = BDMSNNConfig(**{**known, **{k: current[k] for k in RUN_ONLY_FIELDS}})
+    return merged, differ
+
+
+class BDMSNNController:
+    """The spiking controller behind the :class:`~snnctl.controllers.base.Controller` protocol.
+
+    Args:
+        plant, decision: the plate and its decision problem (a :class:`PlateTask` is built
+            from them unless ``task`` is given).
+        config: the network and rule constants.
+        seed: seed of network row 0 (row k: ``seed + k``).
+        task: another plant's task (then ``plant`` / ``decision`` only describe the run).
+    """
+
+    name = "bdm_snn"
+
+    def __init__(self, plant: PlantParams, decision: Any, config: BDMSNNConfig,
+                 seed: int = 0, task: Task | None = None):
+        if not isinstance(config, BDMSNNConfig):
+            raise ValueError(f"config must be a BDMSNNConfig; got {type(config).__name__}")
+        self.plant = plant
+        if isinstance(decision, dp.DecisionParams) and decision.encoder == "regions" \
+                and decision.state_space != config.state_space:
+            decision = decision.replace(state_space=config.state_space)
+        self.decision = decision
+        """The task's config (the plate's DecisionParams, or another plant's task config)."""
+        self.task: Task = task if task is not None else make_task(plant, decision)
+        self.config = config
+        self.seed = int(seed)
+        self.n_plates = 1
+        self.n_networks = int(self.task.n_networks)
+        self.network = BDMSNN(config, self.task.n_states, self.task.n_actions,
+                              batch=self.n_networks, seeds=self._seeds(1))
+        self.network.explore = config.learn
+        self.rule = make_rule(self.network, config)
+        self.record_raster = False
+        """Keep every neuron's spikes of each decision (for :meth:`last_raster`; the run's
+        TensorBoard logger turns it on for the decision period before each raster it logs)."""
+        self._last: Decision | None = None
+        self._raster: Decision | None = None
+        self._new_episodes(None)
+
+    @property
+    def backend(self) -> str:
+        """The name of the backend the networks run on (``controller.backend``, resolved)."""
+        return self.network.backend.name
+
+    def _seeds(self, plates: int) -> np.ndarray:
+        return self.seed + np.arange(plates * self.n_networks, dtype=np.int64)
+
+    def _new_episodes(self, rows: np.ndarray | None) -> None:
+        """Forget the hold and the rewards in progress of ``rows`` (B*N,) bool (None: all)."""
+        n = self.n_plates * self.n_networks
+        if rows is None:
+            self.task.reset(self.n_plates)
+            self._hold = np.zeros((self.n_plates, self.n_networks, 2), dtype=np.int64)
+            """(B, N, 2) the held action and the state it was decided in."""
+            self._holding = np.zeros(self.n_plates, dtype=bool)
+            """(B,) the plate has a held action (a plate reset mid-hold has none: level)."""
+            self._acc = np.zeros(n)
+            """(B*N,) the current hold's rewards summed with gamma^i."""
+            self._credit = np.zeros(n, dtype=bool)
+            """(B*N,) the current hold's decision may be credited."""
+            self._wait = np.zeros(n, dtype=bool)
+            """(B*N,) the last step's shaped reward waits for the next potential."""
+            self._phi = np.zeros(n)
+            """(B*N,) the potential of the last encoded state."""
+            self._i = 0
+            """Steps of the current hold so far (holds are in step across the batch)."""
+            self._decided = False
+            return
+        self.task.reset(self.n_plates, rows.reshape(-1, self.n_networks)[:, 0])
+        self._acc[rows] = 0.0
+        self._credit[rows] = False
+        self._wait[rows] = False
+        self._hold.reshape(-1, 2)[rows] = 0
+        self._holding &= ~rows.reshape(-1, self.n_networks)[:, 0]
+
+    # --- protocol -----------------------------------------------------------------------------
+    def reset(self, batch: int = 1, seed: int | None = None) -> None:
+        """New episodes for ``batch`` plates. The weights (and everything learned) are kept
+        when the batch is unchanged; another ``seed`` then only re-seeds the networks'
+        exploration and tie-break streams (a loaded controller evaluated on another seed).
+        Another batch makes fresh networks."""
+        if not isinstance(batch, (int, np.integer)) or batch < 1:
+            raise ValueError(f"batch={batch!r} must be an integer >= 1")
+        new_seed = self.seed if seed is None else int(seed)
+        if batch != self.n_plates:
+            self.seed, self.n_plates = new_seed, int(batch)
+            self.network.resize(batch * self.n_networks, self._seeds(batch))
+            self.rule.resize(batch * self.n_networks)
+        elif new_seed != self.seed:
+            self.seed = new_seed
+            self.network.reseed(self._seeds(batch))
+        self.network.reset_state()
+        self.rule.reset_state()
+        self._last = self._raster = None
+        self._new_episodes(None)
+
+    def set_learning(self, flag: bool) -> None:
+        """Switch online learning (and its exploration noise) on or off; weights are kept."""
+        self.config = self.config.replace(learn=bool(flag))
+        self.network.explore = bool(flag)
+
+    def states(self, obs: np.ndarray) -> np.ndarray:
+        """(B, N) discrete state of each network for observations (B, ...)."""
+        return self.task.encode(obs)[0]
+
+    @property
+    def decision_period_steps(self) -> int:
+        """Env steps between two decisions (the task's hold)."""
+        return int(self.task.hold_steps)
+
+    @no_grad
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        """The env's actions for observations (B, ...) (plate: (B, 2) in [-1, 1])."""
+        shape = np.shape(obs)
+        n_obs = shape[0] if len(shape) > 1 else 1
+        if n_obs != self.n_plates:
+            raise ValueError(f"got {n_obs} observations for {self.n_plates} plates; "
+                             f"call reset(batch={n_obs}) first")
+        states, phi = self.task.encode(obs)
+        if phi is not None:
+            phi = phi.reshape(-1)
+            if np.count_nonzero(self._wait):      # (cheaper than .any() when small)
+                f = self.task.shaped_reward(self._phi.reshape(-1, self.n_networks),
+                                            phi.reshape(-1, self.n_networks),
+                                            self.config.td_discount).reshape(-1)
+                self._acc += np.where(self._wait, self._weight(self._i - 1) * f, 0.0)
+                self._wait[:] = False
+            self._phi = phi
+        if not self._decided or self._i >= self.task.hold_steps:
+            self._decide(states)
+        return self.task.act(self._hold[..., 0], self._hold[..., 1], self._holding)
+
+    def _weight(self, i: int) -> float:
+        """gamma^i: the weight of the hold's i-th step reward."""
+        return self.config.td_discount ** i
+
+    def _decide(self, states: np.ndarray) -> None:
+        """Deliver the finished hold's reward (before the decision: its TD error needs the
+        new state), then decide for every network."""
+        if self._decided and self.config.learn and np.count_nonzero(self._credit):
+            self.rule.reward(self._acc, self._credit, discount=self._weight(self._i))
+        out = self.network(torch.from_numpy(states.reshape(-1)), record=self.record_raster)
+        self._last = out
+        if out.raster is not None:
+            self._raster = out
+        self._hold[..., 0] = out.action.numpy().reshape(-1, self.n_networks)
+        self._hold[..., 1] = states
+        self._acc[:] = 0.0
+        self._credit[:] = True
+        self._holding[:] = True
+        self._i = 0
+        self._decided = True
+
+    @no_grad
+    def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
+                terminated: np.ndarray) -> None:
+        """The env's answer to the last :meth:`predict`: per-network rewards (B, N) (the
+        plate's ``info["axis_reward"]``), ``info`` and the (B,) terminated flags."""
+        N = self.n_networks
+        term = np.asarray(terminated, dtype=bool).reshape(-1)
+        if term.shape[0] != self.n_plates:
+            raise ValueError(f"terminated has {term.shape[0]} plates; expected {self.n_plates}")
+        r = self.task.reward(axis_reward, info, term, self._phi.reshape(-1, N),
+                             self.config.td_discount)
+        if r.shape != (self.n_plates, N):
+            raise ValueError(f"the reward has shape {r.shape}; expected ({self.n_plates}, {N})")
+        if np.count_nonzero(np.isfinite(r)) != r.size:
+            raise ValueError("the reward must be finite")
+        term_rows = np.repeat(term, N)
+        t_s = None if info is None else info.get("t_s")
+        predicted = None if info is None else info.get("predicted")
+        if t_s is not None:       # an autoreset step: its action was not applied
+            self._credit &= np.repeat(np.asarray(t_s, dtype=np.float64).reshape(-1) > 0, N)
+        if predicted is not None:   # an observation predicted through a serial-line gap
+            self._credit &= np.repeat(~np.asarray(predicted, dtype=bool).reshape(-1), N)
+        w = self._weight(self._i)
+        if self.task.shaped:
+            self._acc += np.where(term_rows, w * r.reshape(-1), 0.0)
+            self._wait = self._credit & ~term_rows
+        else:
+            self._acc += w * r.reshape(-1)
+        self._i += 1
+        if np.count_nonzero(term):
+            if self.config.learn:
+                self.rule.reward(self._acc, self._credit & term_rows, terminal=term_rows)
+            self.rule.reset_state(torch.from_numpy(term_rows))
+            self._new_episodes(term_rows)
+
+    # --- state --------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Weights, visits, noise-stream positions, rule state, config and batch."""
+        return {
+            "config": dataclasses.asdict(self.config),
+            "decision": dataclasses.asdict(self.decision),
+            "seed": self.seed,
+            "n_plates": self.n_plates,
+            "network": {k: v.clone() for k, v in self.network.state_dict().items()},
+            "rule": {k: v.clone() for k, v in self.rule.state_dict().items()},
+            "task": {k: torch.from_numpy(np.array(v)) for k, v in self.task.state_dict().items()},
+            "hold": {"action_state": torch.from_numpy(self._hold.copy()),
+                     "holding": torch.from_numpy(self._holding.copy()),
+                     "reward_sum": torch.from_numpy(self._acc.copy()),
+                     "credit": torch.from_numpy(self._credit.copy()),
+                     "waiting": torch.from_numpy(self._wait.copy()),
+                     "potential": torch.from_numpy(self._phi.copy()),
+                     "steps": self._i, "decided": self._decided},
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`. Every config field the state recorded must equal this
+        controller's; a field added since (absent from the state) must hold its default."""
+        _, differ = checkpoint_config(state, self.config)
+        if differ:
+            raise ValueError(f"state_dict config differs from this controller's config in "
+                             f"{differ}; build the controller with BDMSNNController.load(path) "
+                             f"(or the run's own config) instead")
+        task_differ = _differing(dataclasses.asdict(self.decision), dict(state["decision"]),
+                                 type(self.decision))
+        if task_differ:
+            raise ValueError(f"the state was made for another task: its decision problem "
+                             f"differs in {task_differ} (run it with the task it was trained "
+                             f"on, e.g. task=robust)")
+        plates = int(state["n_plates"])
+        self.seed = int(state["seed"])
+        self.n_plates = plates
+        self.network.resize(plates * self.n_networks, self._seeds(plates))
+        self.rule.resize(plates * self.n_networks)
+        self.network.load_state_dict(state["network"])
+        self.rule.load_state_dict(state["rule"])
+        self._last = self._raster = None
+        self._new_episodes(None)
+        if "task" in state:            # (checkpoints from before tasks and holds have none)
+            self.task.load_state_dict({k: torch.as_tensor(v).numpy()
+                                       for k, v in state["task"].items()})
+        hold = state.get("hold")
+        if hold is not None:
+            arr = {k: torch.as_tensor(v).numpy().copy() for k, v in hold.items()
+                   if k not in ("steps", "decided")}
+            self._hold = arr["action_state"].astype(np.int64)
+            self._holding = arr["holding"].astype(bool)
+            self._acc = arr["reward_sum"].astype(np.float64)
+            self._credit = arr["credit"].astype(bool)
+            self._wait = arr["waiting"].astype(bool)
+            self._phi = arr["potential"].astype(np.float64)
+            self._i, self._decided = int(hold["steps"]), bool(hold["decided"])
+        else:                          # the paper's flow: each step's reward was delivered
+            self._decided = bool(self.rule.has_decision.any())
+            self._i = 1
+
+    def save(self, path: str | Path) -> Path:
+        """Checkpoint (atomic): plant, decision and network config, and :meth:`state_dict`."""
+        return atomic_torch_save(path, {"plant": dataclasses.asdict(self.plant),
+                                        "state": self.state_dict()})
+
+    @classmethod
+    def load(cls, path: str | Path) -> BDMSNNController:
+        """A controller rebuilt from :meth:`save`; it continues exactly where it was saved."""
+        blob = torch.load(path, weights_only=True)
+        st = blob["state"]
+        plant = PlantParams(**blob["plant"])
+        decision = dp.DecisionParams(**st["decision"])
+        known = {f.name for f in dataclasses.fields(BDMSNNConfig)}
+        config = BDMSNNConfig(**{k: v for k, v in st["config"].items() if k in known})
+        ctl = cls(plant, decision, config, seed=int(st["seed"]))
+        ctl.load_state_dict(st)
+        return ctl
+
+    # --- diagnostics --------------------------------------------------------------------------
+    def weights(self) -> dict[str, np.ndarray]:
+        """Plastic weights (magnitudes) by target: {"StrD1", "StrD2"} -> (B, N, ns, na)."""
+        out = {}
+        for name, w in self.network.weights().items():
+            target = self.network.specs[name].target
+            out[target] = w.detach().cpu().numpy().reshape(self.n_plates, self.n_networks,
+                                                           self.network.ns, self.network.na)
+        return out
+
+    def last_raster(self) -> dict[str, np.ndarray]:
+        """Per population, (T, n) bool spikes of the last recorded decision (``record_raster``)
+        of plate 0, axis x; empty when none was recorded."""
+        out = self._raster
+        if out is None or out.raster is None:
+            return {}
+        T = int(out.steps[0])
+        r = out.raster[:T, 0].cpu().numpy()
+        return {name: r[:, sl] for name, sl in self.network.slices.items()}
+
+    def pm_rates(self) -> np.ndarray:
+        """(B*N, na) PM spikes per network step of each network's last decision."""
+        if self._last is None:
+            raise RuntimeError("the controller has made no decision yet")
+        out = self._last
+        steps = out.steps.clamp_min(1).to(torch.float64)[:, None]
+        return (out.pm_spikes.to(torch.float64) / steps).cpu().numpy()
+
+    def last_decision_steps(self) -> np.ndarray:
+        """(B, 2) network steps each axis' last decision took (empty before any decision)."""
+        if self._last is None:
+            return np.zeros((0, self.n_networks), dtype=np.int64)
+        return self._last.steps.cpu().numpy().reshape(-1, self.n_networks)
+
+    def silent_decisions(self) -> np.ndarray:
+        """(B, 2) bool: the last decision's network was silent (random fallback action)."""
+        if self._last is None:
+            return np.zeros((0, self.n_networks), dtype=bool)
+        return self._last.silent.cpu().numpy().reshape(-1, self.n_networks)

@@ -1,0 +1,565 @@
+"""Sim-to-real transfer of a spiking controller (the paper's Section 4.2).
+
+Weights learned in simulation are carried to the target plant (the emulator with a reality
+gap, or a real plate). The topology (every projection's connectivity mask and sign) and the
+learned weights are frozen; only two global factors are fitted, one multiplying every
+excitatory weight and one every inhibitory weight, so that the firing-rate distribution of the
+output neurons (PM) on the target plant matches the one recorded in simulation. Control then
+continues with online R-STDP.
+
+Method (:func:`run_calibration`):
+
+1. Reference: run the controller in simulation with learning off for
+   ``reference_decisions`` decisions; after each decision record the firing rate (spikes per
+   network step) of every PM neuron of every network.
+2. Fit: a coarse-to-fine search on a log grid of (excitatory, inhibitory) factors. Each
+   candidate runs ``candidate_decisions`` decisions on the target plant with learning off;
+   its distance to the reference is the sum over PM ranks (the winner's rate, the
+   runner-up's, ...) of the 1-Wasserstein distance between the target and the reference
+   rate distributions (rank order makes the excitatory drive, which sets the winner's rate,
+   and the inhibition, which silences the losers, separately visible).
+3. The best factors are applied, the rates recorded again ("after"), and the factors,
+   distances, search history and the three histograms (simulation, before, after) are
+   written to the run folder (``sim2real.json``, ``pm_rates_hist.png``).
+
+What the controller must offer (any :class:`~snnctl.controllers.base.Controller`):
+
+* its networks as ``torch.nn.Module`` (the controller itself, or attributes of it) built from
+  :class:`snnctl.snn.projections.Projection` / ``PlasticProjection`` (their ``sign`` says
+  excitatory or inhibitory) - or a method ``set_weight_scales(excitatory, inhibitory)``;
+* the PM population as a :class:`snnctl.snn.lif.LIF` module whose name ends in ``pm``
+  (case-insensitive; its forward hook sees every step's spikes, shape ``(..., n_actions)``)
+  - or a method ``pm_rates() -> ndarray (..., n_actions)`` giving the last decision's rates;
+* a learning switch: ``set_learning(bool)``, a bool attribute ``learn``, or a frozen
+  ``config`` with a ``learn`` field (replaced).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import json
+import math
+import subprocess
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.stats import wasserstein_distance
+from torch import nn
+
+from snnctl.common.io import atomic_write_bytes, atomic_write_json
+
+RESULT_FILE = "sim2real.json"
+HIST_FILE = "pm_rates_hist.png"
+CONTROL_FILE = "sim2real_control.json"
+HIST_HEADROOM = 1.05
+"""The histograms reach 5 % beyond the largest rate seen."""
+
+
+@dataclass(frozen=True)
+class Sim2RealConfig:
+    """Constants of the calibration (decisions are controller decisions = env steps)."""
+
+    reference_decisions: int = 400
+    """Decisions recorded in simulation (the reference distribution)."""
+    candidate_decisions: int = 80
+    """Decisions on the target plant per candidate pair of factors."""
+    rounds: int = 4
+    """Coarse-to-fine rounds of the grid search."""
+    grid_points: int = 3
+    """Points per factor and round (odd, >= 3; the grid is centred on the best so far)."""
+    initial_log2_span: float = 2.0
+    """First round: factors from 2^-span to 2^+span around the start (x/÷4)."""
+    shrink: float = 0.5
+    """Span factor from one round to the next."""
+    min_factor: float = 1.0 / 16.0
+    max_factor: float = 16.0
+    hist_bins: int = 20
+    """Bins of the firing-rate histograms (spikes per network step, 0 to the largest rate)."""
+    seed: int = 0
+    """Seed of the env resets and controller resets during the calibration."""
+
+    def __post_init__(self) -> None:
+        for f in ("reference_decisions", "candidate_decisions", "rounds", "hist_bins"):
+            v = getattr(self, f)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"{f}={v!r} must be an integer >= 1")
+        if not isinstance(self.grid_points, int) or self.grid_points < 3 \
+                or self.grid_points % 2 == 0:
+            raise ValueError(f"grid_points={self.grid_points!r} must be an odd integer >= 3")
+        if not self.initial_log2_span > 0 or not 0 < self.shrink < 1:
+            raise ValueError(f"need initial_log2_span > 0 and 0 < shrink < 1; got "
+                             f"{self.initial_log2_span!r}, {self.shrink!r}")
+        if not 0 < self.min_factor < 1 < self.max_factor:
+            raise ValueError(f"need 0 < min_factor < 1 < max_factor; got "
+                             f"{self.min_factor!r}, {self.max_factor!r}")
+
+
+# --- access to the network ------------------------------------------------------------------
+def module_roots(controller: Any) -> list[nn.Module]:
+    """The ``nn.Module`` objects of a controller (itself, its attributes, lists/dicts of them)."""
+    if isinstance(controller, nn.Module):
+        return [controller]
+    roots: list[nn.Module] = []
+    for value in vars(controller).values():
+        items = value.values() if isinstance(value, dict) else (
+            value if isinstance(value, (list, tuple)) else [value])
+        roots += [v for v in items if isinstance(v, nn.Module)]
+    return roots
+
+
+def _named_modules(controller: Any):
+    seen = set()
+    for root in module_roots(controller):
+        for name, mod in root.named_modules():
+            if id(mod) not in seen:
+                seen.add(id(mod))
+                yield name, mod
+
+
+class WeightScaler:
+    """Scales every excitatory and every inhibitory weight by global factors.
+
+    Factors are relative to the weights at construction (the transferred ones). Plastic
+    projections' bounds (``w_min``, ``w_max``, ``w_init``) are scaled with them, so that R-STDP
+    continues in the scaled range.
+    """
+
+    def __init__(self, controller: Any):
+        from snnctl.snn.projections import PlasticProjection, Projection
+
+        self.controller = controller
+        self._custom = getattr(controller, "set_weight_scales", None)
+        self.projections = [m for _, m in _named_modules(controller)
+                            if isinstance(m, (Projection, PlasticProjection))]
+        if self._custom is None and not self.projections:
+            raise ValueError(
+                f"{type(controller).__name__} exposes no snnctl.snn.projections Projection / "
+                "PlasticProjection modules and no set_weight_scales(excitatory, inhibitory): "
+                "its weights cannot be scaled")
+        self._base = [m.weight.detach().clone() for m in self.projections]
+        # (w_min, w_max, w_init) of a plastic projection, None for a fixed one.
+        self._bounds: list[tuple[float, float, float] | None] = [
+            (m.w_min, m.w_max, m.w_init) if isinstance(m, PlasticProjection) else None
+            for m in self.projections]
+        self.factors = (1.0, 1.0)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Number of excitatory / inhibitory projections found."""
+        exc = sum(m.sign > 0 for m in self.projections)
+        return {"excitatory": exc, "inhibitory": len(self.projections) - exc}
+
+    def apply(self, excitatory: float, inhibitory: float) -> None:
+        """Set the factors (relative to the transferred weights)."""
+        for name, v in (("excitatory", excitatory), ("inhibitory", inhibitory)):
+            if not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name}={v!r} must be a finite factor > 0")
+        self.factors = (float(excitatory), float(inhibitory))
+        if self._custom is not None:
+            self._custom(float(excitatory), float(inhibitory))
+            return
+        from snnctl.snn.projections import PlasticProjection
+
+        with torch.no_grad():
+            for m, base, bounds in zip(self.projections, self._base, self._bounds):
+                k = excitatory if m.sign > 0 else inhibitory
+                if m.weight.shape != base.shape:
+                    raise ValueError(f"a projection's weight changed shape {tuple(base.shape)}"
+                                     f" -> {tuple(m.weight.shape)} during the calibration "
+                                     "(do not reset the controller to another batch)")
+                m.weight.copy_(base * k)
+                if bounds is not None and isinstance(m, PlasticProjection):
+                    w_min, w_max, w_init = bounds
+                    m.w_min, m.w_max, m.w_init = w_min * k, w_max * k, w_init * k
+
+
+class PMRecorder:
+    """Firing rates of the PM neurons during the last decision (spikes per network step)."""
+
+    def __init__(self, controller: Any):
+        from snnctl.snn.lif import LIF
+
+        self.controller = controller
+        self._custom = getattr(controller, "pm_rates", None)
+        self._handles = []
+        self._sum: torch.Tensor | None = None
+        self._steps = 0
+        if self._custom is not None:
+            return
+        pms = [m for name, m in _named_modules(controller)
+               if isinstance(m, LIF) and name.lower().rsplit(".", 1)[-1].endswith("pm")]
+        if not pms:
+            raise ValueError(
+                f"{type(controller).__name__} has no snnctl.snn.lif.LIF module named '*pm' "
+                "and no pm_rates() method: its PM firing rates cannot be recorded")
+        for m in pms:
+            self._handles.append(m.register_forward_hook(self._hook))
+
+    def _hook(self, module, inputs, output) -> None:
+        spikes = output.detach().to(torch.float64)
+        if self._sum is None or self._sum.shape != spikes.shape:
+            self._sum = torch.zeros_like(spikes)
+            self._steps = 0
+        self._sum += spikes
+        self._steps += 1
+
+    def take(self) -> np.ndarray:
+        """Rates ``(networks, n_actions)`` since the last call."""
+        if self._custom is not None:
+            rates = np.asarray(self._custom(), dtype=np.float64)
+        elif self._sum is None or self._steps == 0:
+            raise RuntimeError("no PM activity was recorded during the last decision")
+        else:
+            rates = (self._sum / self._steps).numpy()
+            self._sum, self._steps = None, 0
+        return rates.reshape(-1, rates.shape[-1])
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.remove()
+        self._handles = []
+
+
+def get_learning(controller: Any) -> bool | None:
+    """The controller's learning switch when it can be read (see :func:`set_learning`)."""
+    learn = getattr(controller, "learn", None)
+    if isinstance(learn, bool):
+        return learn
+    learn = getattr(getattr(controller, "config", None), "learn", None)
+    return learn if isinstance(learn, bool) else None
+
+
+def set_learning(controller: Any, flag: bool) -> None:
+    """Switch a controller's online learning on or off (see the module docstring)."""
+    if hasattr(controller, "set_learning"):
+        controller.set_learning(bool(flag))
+    elif isinstance(getattr(controller, "learn", None), bool):
+        controller.learn = bool(flag)
+    elif hasattr(getattr(controller, "config", None), "learn"):
+        controller.config = dataclasses.replace(controller.config, learn=bool(flag))
+    else:
+        raise ValueError(f"{type(controller).__name__} has no set_learning(), no bool 'learn' "
+                         "and no config.learn: learning cannot be switched")
+
+
+# --- running ----------------------------------------------------------------------------------
+@dataclass
+class RunRecord:
+    """What one closed-loop run on an env recorded."""
+
+    rates: np.ndarray
+    """(decisions * networks, n_actions) PM rates."""
+    in_target: np.ndarray
+    """(decisions,) bool: ball in the target region after each step."""
+    error_m: np.ndarray
+    """(decisions,) radial distance of the (measured) ball from the target after each step."""
+    reward: np.ndarray
+    """(decisions,) summed reward of each step."""
+    episodes: int = 1
+
+
+def run_controller(controller: Any, env: Any, decisions: int, recorder: PMRecorder | None,
+                   learn: bool, seed: int | None = None) -> RunRecord:
+    """Run ``decisions`` env steps closed loop; records PM rates when ``recorder`` is given.
+
+    ``learn``: the controller learns (``observe`` is called) or not. ``seed`` seeds the first
+    env reset; episodes that end are reset without a seed. The controller is reset for one
+    plate, keeping its weights.
+    """
+    from snnctl.controllers.base import as_batch
+
+    set_learning(controller, learn)
+    rates, in_target, rewards, error = [], [], [], []
+    params = getattr(getattr(env, "unwrapped", env), "params", None)
+    target = np.asarray(params.target_m if params is not None else (0.0, 0.0))
+    episodes = 1
+    obs, info = env.reset(seed=seed)
+    controller.reset(batch=1)  # no seed: a new seed may give fresh networks (weights lost)
+    for _ in range(decisions):
+        action = controller.predict(as_batch(obs))
+        if recorder is not None:
+            rates.append(recorder.take())
+        obs, reward, term, trunc, info = env.step(np.asarray(action)[0])
+        if learn:
+            controller.observe(np.asarray(info["axis_reward"], dtype=np.float64)[None], info,
+                               np.array([term]))
+        in_target.append(bool(info["in_target"]))
+        error.append(float(np.hypot(*(np.asarray(info["pos_m"]) - target))))
+        rewards.append(float(reward))
+        if term or trunc:
+            obs, info = env.reset()
+            controller.reset(batch=1)
+            episodes += 1
+    n_actions = rates[0].shape[-1] if rates else 0
+    return RunRecord(rates=np.concatenate(rates) if rates else np.zeros((0, n_actions)),
+                     in_target=np.asarray(in_target), error_m=np.asarray(error),
+                     reward=np.asarray(rewards),
+                     episodes=episodes)
+
+
+def rate_distance(reference: np.ndarray, target: np.ndarray) -> float:
+    """Sum over PM ranks of the 1-Wasserstein distance of the rate distributions.
+
+    Each row (one network's PM rates in one decision) is sorted descending; column k is the
+    rate of the k-th most active PM neuron.
+    """
+    ref = -np.sort(-np.asarray(reference), axis=1)
+    tgt = -np.sort(-np.asarray(target), axis=1)
+    if ref.shape[1] != tgt.shape[1] or not len(ref) or not len(tgt):
+        raise ValueError(f"rate arrays {ref.shape} and {tgt.shape} cannot be compared")
+    return float(sum(wasserstein_distance(ref[:, k], tgt[:, k]) for k in range(ref.shape[1])))
+
+
+@dataclass
+class Sim2RealResult:
+    excitatory: float
+    inhibitory: float
+    distance_before: float
+    distance_after: float
+    reference_rates: np.ndarray
+    before_rates: np.ndarray
+    after_rates: np.ndarray
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        return {"excitatory_factor": self.excitatory, "inhibitory_factor": self.inhibitory,
+                "distance_before": self.distance_before, "distance_after": self.distance_after,
+                "mean_pm_rate": {"simulation": float(self.reference_rates.mean()),
+                                 "before": float(self.before_rates.mean()),
+                                 "after": float(self.after_rates.mean())},
+                "evaluations": len(self.history)}
+
+
+def fit_scales(controller: Any, reference_rates: np.ndarray, target_env: Any,
+               config: Sim2RealConfig = Sim2RealConfig(),
+               scaler: WeightScaler | None = None,
+               recorder: PMRecorder | None = None) -> Sim2RealResult:
+    """Fit the excitatory and inhibitory factors on ``target_env`` (learning off)."""
+    scaler = scaler or WeightScaler(controller)
+    recorder = recorder or PMRecorder(controller)
+    cache: dict[tuple[float, float], tuple[float, np.ndarray]] = {}
+    history: list[dict[str, float]] = []
+
+    def evaluate(log_e: float, log_i: float) -> float:
+        key = (round(log_e, 9), round(log_i, 9))
+        if key not in cache:
+            scaler.apply(2.0 ** log_e, 2.0 ** log_i)
+            rec = run_controller(controller, target_env, config.candidate_decisions, recorder,
+                                 learn=False, seed=config.seed)
+            d = rate_distance(reference_rates, rec.rates)
+            cache[key] = (d, rec.rates)
+            history.append({"excitatory": 2.0 ** log_e, "inhibitory": 2.0 ** log_i,
+                            "distance": d, "in_target": float(rec.in_target.mean())})
+        return cache[key][0]
+
+    lo, hi = math.log2(config.min_factor), math.log2(config.max_factor)
+    best = (0.0, 0.0)
+    before = evaluate(*best)
+    before_rates = cache[(0.0, 0.0)][1]
+    span = config.initial_log2_span
+    half = config.grid_points // 2
+    for _ in range(config.rounds):
+        step = span / half
+        grid = [(min(hi, max(lo, best[0] + i * step)), min(hi, max(lo, best[1] + j * step)))
+                for i in range(-half, half + 1) for j in range(-half, half + 1)]
+        scores = [(evaluate(*g), g) for g in grid]
+        best = min(scores + [(evaluate(*best), best)], key=lambda s: s[0])[1]
+        span *= config.shrink
+    scaler.apply(2.0 ** best[0], 2.0 ** best[1])
+    d_best, rates_best = cache[(round(best[0], 9), round(best[1], 9))]
+    return Sim2RealResult(excitatory=2.0 ** best[0], inhibitory=2.0 ** best[1],
+                          distance_before=before, distance_after=d_best,
+                          reference_rates=reference_rates, before_rates=before_rates,
+                          after_rates=rates_best, history=history)
+
+
+def hist_edges(result: Sim2RealResult, bins: int) -> np.ndarray:
+    """Common bin edges of the three histograms: 0 to the largest rate seen (at most 1)."""
+    top = max(float(r.max()) if r.size else 0.0
+              for r in (result.reference_rates, result.before_rates, result.after_rates))
+    top = min(1.0, top * HIST_HEADROOM) if top > 0 else 1.0
+    return np.linspace(0.0, top, bins + 1)
+
+
+def histograms(result: Sim2RealResult, bins: int) -> dict[str, Any]:
+    """Histogram counts (rates in spikes/step) of simulation, before and after."""
+    edges = hist_edges(result, bins)
+    out: dict[str, Any] = {"bin_edges": edges.tolist()}
+    for name, rates in (("simulation", result.reference_rates), ("before", result.before_rates),
+                        ("after", result.after_rates)):
+        out[name] = np.histogram(np.clip(rates.ravel(), 0, edges[-1]), bins=edges)[0].tolist()
+    return out
+
+
+def plot_histograms(result: Sim2RealResult, bins: int) -> bytes:
+    """PNG of the PM firing-rate histograms: simulation vs target before / after."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    edges = hist_edges(result, bins)
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
+    for ax, (name, rates) in zip(axes, (("before", result.before_rates),
+                                        ("after", result.after_rates))):
+        ax.hist(np.clip(result.reference_rates.ravel(), 0, edges[-1]), bins=edges,
+                density=True, alpha=0.5, label="simulation")
+        ax.hist(np.clip(rates.ravel(), 0, edges[-1]), bins=edges, density=True, histtype="step",
+                linewidth=2, label=f"target, {name}")
+        ax.set_xlabel("PM firing rate (spikes / network step)")
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("density")
+    axes[0].set_title(f"before: distance {result.distance_before:.3f}", fontsize=9)
+    axes[1].set_title(f"after: exc x{result.excitatory:.2f}, inh x{result.inhibitory:.2f}, "
+                      f"distance {result.distance_after:.3f}", fontsize=9)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def run_calibration(controller: Any, sim_env: Any, target_env: Any, run_dir: str,
+                    config: Sim2RealConfig = Sim2RealConfig()) -> Sim2RealResult:
+    """Record the reference in simulation, fit the factors on the target plant, apply them,
+    write ``sim2real.json`` and ``pm_rates_hist.png`` to ``run_dir``."""
+    scaler = WeightScaler(controller)
+    recorder = PMRecorder(controller)
+    # Everything but the two factors is restored afterwards (visit counts, rule traces, RNG
+    # positions, the learning switch), so the calibration leaves only the factors behind.
+    snapshot = controller.state_dict() if hasattr(controller, "state_dict") else None
+    learning = get_learning(controller)
+    try:
+        ref = run_controller(controller, sim_env, config.reference_decisions, recorder,
+                             learn=False, seed=config.seed)
+        result = fit_scales(controller, ref.rates, target_env, config, scaler, recorder)
+    finally:
+        recorder.close()
+        if learning is not None:
+            set_learning(controller, learning)
+        if snapshot is not None:
+            controller.load_state_dict(snapshot)
+    scaler.apply(result.excitatory, result.inhibitory)
+    out = Path(run_dir)
+    atomic_write_json(out / RESULT_FILE, {
+        **result.summary(), "config": dataclasses.asdict(config),
+        "projections": scaler.counts, "reference_in_target": float(ref.in_target.mean()),
+        "histograms": histograms(result, config.hist_bins), "history": result.history})
+    atomic_write_bytes(out / HIST_FILE, plot_histograms(result, config.hist_bins))
+    return result
+
+
+def control(controller: Any, env: Any, steps: int, seed: int | None = None) -> RunRecord:
+    """Control ``env`` for ``steps`` with online learning (R-STDP) continuing."""
+    return run_controller(controller, env, steps, None, learn=True, seed=seed)
+
+
+def control_summary(rec: RunRecord, control_period_s: float) -> dict[str, Any]:
+    """Figures of a control run: time in target and mean error over its last half, the first
+    time the ball was in the target."""
+    half = len(rec.in_target) // 2
+    hits = np.flatnonzero(rec.in_target)
+    return {"steps": int(len(rec.in_target)),
+            "in_target_last_half": float(rec.in_target[half:].mean()),
+            "mean_error_last_half_mm": float(rec.error_m[half:].mean() * 1e3),
+            "first_in_target_s": (float((hits[0] + 1) * control_period_s) if hits.size
+                                  else None),
+            "reward_mean": float(rec.reward.mean()), "episodes": rec.episodes}
+
+
+# --- command line -----------------------------------------------------------------------------
+def _load_snn(path: str):
+    """The trained controller of ``path``: a run folder / ``checkpoint.pt`` of an ``snnctl``
+    run (``controller=bdm_snn``), or a file written by ``BDMSNNController.save``.
+
+    Either is read without running code from the file (``torch.load(weights_only=True)``
+    after the checks of :func:`snnctl.common.io.safe_torch_load`); any problem is a
+    :class:`~snnctl.common.io.CheckpointError` naming the file.
+    """
+    from snnctl.common.io import CheckpointError
+    from snnctl.controllers.bdm_snn import BDMSNNController
+    from snnctl.runs.checkpoint import checkpoint_data, checkpoint_path, is_checkpoint_data
+    from snnctl.runs.session import load_trained
+
+    p = checkpoint_path(path)
+    data = None if Path(path).is_dir() else checkpoint_data(p)
+    if data is None or is_checkpoint_data(data):
+        return load_trained(path, "bdm_snn")[0]
+    if not (isinstance(data, dict) and set(data) == {"plant", "state"}):
+        raise CheckpointError(p, "neither an snnctl run checkpoint nor a file written by "
+                                 "BDMSNNController.save")
+    try:
+        return BDMSNNController.load(p)
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+        raise CheckpointError(p, f"not a valid BDMSNNController.save file "
+                                 f"({type(exc).__name__}: {exc})") from None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m snnctl.experiments.sim2real --checkpoint CKPT --run-dir DIR (--url PORT |
+    --emulate "FLAGS")``: calibrate, then control with R-STDP for ``--steps``."""
+    p = argparse.ArgumentParser(prog="python -m snnctl.experiments.sim2real")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--run-dir", required=True)
+    p.add_argument("--url", default=None, help="serial port of the target plate")
+    p.add_argument("--emulate", default=None,
+                   help='start the emulator with these flags, e.g. "--delay-steps 2 '
+                        '--friction-scale 2 --noise-scale 3"')
+    p.add_argument("--steps", type=int, default=1000, help="control steps after calibration")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-calibration", action="store_true",
+                   help="transfer the weights unchanged (the comparison without calibration)")
+    args = p.parse_args(argv)
+    if (args.url is None) == (args.emulate is None):
+        p.error("give exactly one of --url and --emulate")
+    torch.set_num_threads(1)
+    from snnctl.envs import BallOnPlateEnv
+    from snnctl.hardware.config import SerialConfig
+    from snnctl.hardware.serial_env import SerialPlateEnv
+
+    try:
+        controller = _load_snn(args.checkpoint)
+    except ValueError as exc:  # CheckpointError: one line, nothing started or written
+        print(f"snnctl: error: {exc}", file=sys.stderr)
+        return 2
+    plant = getattr(controller, "plant", None)
+    decision = getattr(controller, "decision", None)
+    emu = None
+    try:
+        url = args.url
+        if args.emulate is not None:
+            emu = subprocess.Popen([sys.executable, "-m", "snnctl.hardware.emulator", "--seed",
+                                    str(args.seed), *args.emulate.split()],
+                                   stdout=subprocess.PIPE, text=True)
+            if emu.stdout is None:
+                raise RuntimeError("the emulator's stdout is not a pipe")
+            url = emu.stdout.readline().strip()
+        sim_env = BallOnPlateEnv(params=plant, decision=decision)
+        with SerialPlateEnv(SerialConfig(url=url), params=plant, decision=decision) as env:
+            summary: dict[str, Any] = {"calibrated": not args.no_calibration,
+                                       "emulator_flags": args.emulate, "url": url}
+            if not args.no_calibration:
+                result = run_calibration(controller, sim_env, env, args.run_dir,
+                                         Sim2RealConfig(seed=args.seed))
+                summary.update(result.summary())
+            rec = control(controller, env, args.steps, seed=args.seed)
+            summary["control"] = control_summary(rec, env.params.control_period_s)
+            summary["link"] = env.link_stats()
+        atomic_write_json(Path(args.run_dir) / CONTROL_FILE, summary)
+        print(json.dumps(summary, indent=2))
+    finally:
+        if emu is not None:
+            emu.terminate()
+            emu.wait(timeout=10)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,215 @@
+"""Run checkpoints (``checkpoint.pt``): plain data, read without running code from the file.
+
+A checkpoint holds the run's :class:`~snnctl.spec.RunSpec`, the controller's and the env's
+state, the observation the next step acts on and the trajectory so far, so that an
+interrupted run resumes bit for bit (:func:`snnctl.runs.session.resume`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from snnctl.common import plaindata
+from snnctl.common.io import (
+    CheckpointError,
+    PickledObjectsError,
+    atomic_torch_save,
+    read_user_file,
+    safe_torch_load,
+)
+from snnctl.spec import RunSpec
+
+CHECKPOINT_FILE = "checkpoint.pt"
+"""Name of the run's checkpoint in its folder."""
+CHECKPOINT_FORMAT = "snnctl-checkpoint"
+"""The ``"format"`` entry that marks a file as an snnctl run checkpoint."""
+CHECKPOINT_VERSION = 2
+"""Format version of ``checkpoint.pt``: 2 = plain data (version 1 pickled Python objects and
+is read only by ``snnctl-migrate-checkpoint``, :mod:`snnctl.runs.migrate`)."""
+CHECKPOINT_KEYS = ("format", "version", *plaindata.STORED_KEYS)
+"""Entries of a format-2 file: the marks, the :class:`Checkpoint` fields as JSON text (tensors
+replaced by references) and the tensor buffers they refer to."""
+LEGACY_CHECKPOINT_GLOBAL = "snnctl.runner.RunSpec"
+"""A pickled global every format-1 checkpoint names (its pickled :class:`RunSpec`)."""
+LEGACY_CHECKPOINT_MODULES = ("snnctl.", "baselines.", "numpy.")
+"""Where every global a format-1 checkpoint of snnctl names comes from."""
+
+CONFIG_DATACLASSES = {
+    "RunSpec": ("snnctl.spec", "RunSpec"),
+    "TrainingSpec": ("snnctl.spec", "TrainingSpec"),
+    "PlantParams": ("snnctl.physics.params", "PlantParams"),
+    "DecisionParams": ("snnctl.physics.decision", "DecisionParams"),
+    "CartPoleParams": ("snnctl.tasks.cartpole", "CartPoleParams"),
+    "MetricsParams": ("snnctl.metrics", "MetricsParams"),
+    "BDMSNNConfig": ("snnctl.snn.config", "BDMSNNConfig"),
+    "PDConfig": ("snnctl.baselines.classical", "PDConfig"),
+    "LQRConfig": ("snnctl.baselines.classical", "LQRConfig"),
+    "PPOConfig": ("snnctl.baselines.ppo_config", "PPOConfig"),
+    "SerialConfig": ("snnctl.hardware.config", "SerialConfig"),
+}
+"""The config dataclasses a checkpoint may hold, by their plain-data name (modules are
+imported when a checkpoint holds one; a controller registered with a ``config_type`` adds
+its own)."""
+for _name, (_module, _attribute) in CONFIG_DATACLASSES.items():
+    plaindata.register_lazy_dataclass(_name, _module, _attribute)
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """What ``checkpoint.pt`` holds (format :data:`CHECKPOINT_VERSION`), as typed objects.
+
+    On disk it is plain data (:mod:`snnctl.common.plaindata`), written by ``torch.save`` and read
+    by ``torch.load(weights_only=True)``: ``{"format": CHECKPOINT_FORMAT, "version":
+    CHECKPOINT_VERSION, "json": <these fields as JSON text>, "tensors": <one flat tensor per
+    dtype>}``. In the JSON the spec and its configs are dicts, every tensor or array a
+    reference into the buffers (:func:`snnctl.common.plaindata.pack_tensors`), the env's generators
+    their ``bit_generator.state``.
+    """
+
+    spec: RunSpec
+    step: int
+    """Control steps done (rows of ``trajectory``)."""
+    episode: int
+    """The episode the next step belongs to."""
+    completed: bool
+    """All ``spec.steps`` steps are done."""
+    controller_name: str
+    controller: dict[str, Any]
+    """The controller's ``state_dict()``; numpy arrays in it are read back as tensors."""
+    env: dict[str, Any] | None
+    """The env's ``get_state()`` (:mod:`snnctl.envs.state_io`); None for a real plate."""
+    obs: np.ndarray
+    """(4,) the observation the next step acts on."""
+    trajectory: dict[str, np.ndarray]
+    """The trajectory columns so far, ``step`` rows each."""
+    config_text: str = ""
+    wall_s: float = 0.0
+    """Wall time of the run's steps so far, over all its segments (a resumed run adds its
+    own), s."""
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.step <= self.spec.steps:
+            raise ValueError(f"step={self.step} must lie in [0, spec.steps={self.spec.steps}]")
+        if self.episode < 0:
+            raise ValueError(f"episode={self.episode} must be >= 0")
+        episodes_done = 0 < self.spec.episodes <= self.episode
+        if self.completed and self.step != self.spec.steps and not episodes_done:
+            raise ValueError(f"completed=True at step {self.step} of {self.spec.steps} "
+                             f"(episode {self.episode} of {self.spec.episodes})")
+        if self.controller_name != self.spec.controller:
+            raise ValueError(f"controller_name={self.controller_name!r} is not the spec's "
+                             f"controller {self.spec.controller!r}")
+        if np.shape(self.obs) != (4,):
+            raise ValueError(f"obs has shape {np.shape(self.obs)}; expected (4,)")
+        bad = {k: np.shape(v) for k, v in self.trajectory.items()
+               if np.shape(v) != (self.step,)}
+        if bad:
+            raise ValueError(f"trajectory columns {bad} do not have {self.step} rows")
+
+
+def checkpoint_path(path: str | Path) -> Path:
+    """The ``checkpoint.pt`` of a run folder, or ``path`` itself when it is not a folder."""
+    p = Path(path)
+    return p / CHECKPOINT_FILE if p.is_dir() else p
+
+
+def save_checkpoint(path: str | Path, checkpoint: Checkpoint) -> Path:
+    """Write ``checkpoint`` to ``path`` atomically, as plain data."""
+    tree = plaindata.fields_to_plain(checkpoint, "checkpoint")
+    return atomic_torch_save(path, {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                                    **plaindata.to_stored(tree)})
+
+
+def read_checkpoint(path: str | Path) -> Checkpoint:
+    """The :class:`Checkpoint` of a run folder or a ``checkpoint.pt``, read without running
+    any code from the file.
+
+    Anything wrong — missing, empty, truncated, damaged, another program's file, pickled
+    objects, another format version, entries that are not what they should be — is a
+    :class:`~snnctl.common.io.CheckpointError` (a ``ValueError``) whose message is one line:
+    ``checkpoint PATH: <what is wrong>``.
+    """
+    given = Path(path)
+    if given.is_dir() and not (given / CHECKPOINT_FILE).exists():
+        raise CheckpointError(given, f"no {CHECKPOINT_FILE} in this folder (not a run folder, "
+                                     f"or its run never reached a checkpoint)")
+    p = checkpoint_path(path)
+    if not p.exists():
+        raise CheckpointError(p, "no such file or folder")
+    return decode_checkpoint(checkpoint_data(p), p)
+
+
+def checkpoint_data(path: Path) -> Any:
+    """The plain data of the ``torch.save`` file ``path`` (:func:`snnctl.common.io.safe_torch_load`);
+    a format-1 snnctl checkpoint is refused with the way to convert it."""
+    try:
+        return safe_torch_load(read_user_file(path), path)
+    except PickledObjectsError as exc:
+        if LEGACY_CHECKPOINT_GLOBAL not in exc.names:
+            raise
+        foreign = [n for n in exc.names if not n.startswith(LEGACY_CHECKPOINT_MODULES)]
+        if foreign:
+            raise CheckpointError(path, f"refused: a format-1 checkpoint that also holds "
+                                        f"pickled {foreign[:4]}, which no snnctl checkpoint "
+                                        f"holds (not even snnctl-migrate-checkpoint converts "
+                                        f"it)") from None
+        raise CheckpointError(path, f"format version 1 (pickled Python objects), which snnctl "
+                                    f"no longer loads because loading it runs code named in "
+                                    f"the file; if you trust where it came from, convert it "
+                                    f"once with: snnctl-migrate-checkpoint {path} NEW") from None
+
+
+def is_checkpoint_data(data: Any) -> bool:
+    """True if ``data`` (plain data of a file) claims to be an snnctl run checkpoint."""
+    return isinstance(data, dict) and data.get("format") == CHECKPOINT_FORMAT
+
+
+def decode_checkpoint(data: Any, p: Path) -> Checkpoint:
+    """The :class:`Checkpoint` that plain ``data`` (read from file ``p``) holds, or
+    :class:`~snnctl.common.io.CheckpointError` saying what is wrong."""
+    if not is_checkpoint_data(data):
+        raise CheckpointError(p, f"not an snnctl checkpoint (it holds {_describe(data)}; an "
+                                 f"snnctl checkpoint is a dict with format="
+                                 f"{CHECKPOINT_FORMAT!r})")
+    version = data.get("version")
+    if version != CHECKPOINT_VERSION:
+        if isinstance(version, int) and not isinstance(version, bool) \
+                and version > CHECKPOINT_VERSION:
+            problem = (f"format version {version} is newer than this snnctl reads "
+                       f"({CHECKPOINT_VERSION}); update snnctl")
+        elif isinstance(version, int) and not isinstance(version, bool) and version >= 1:
+            problem = (f"format version {version}; this snnctl reads version "
+                       f"{CHECKPOINT_VERSION} (convert it with snnctl-migrate-checkpoint)")
+        else:
+            problem = f"format version {version!r} is unknown (expected {CHECKPOINT_VERSION})"
+        raise CheckpointError(p, problem)
+    if set(data) != set(CHECKPOINT_KEYS):
+        raise CheckpointError(p, f"malformed: entries {sorted(map(str, data))}, expected "
+                                 f"{list(CHECKPOINT_KEYS)}")
+    try:
+        body = plaindata.from_stored({k: data[k] for k in plaindata.STORED_KEYS})
+        return plaindata.from_plain(body, Checkpoint, "")
+    except plaindata.PlainDataError as exc:
+        raise CheckpointError(p, f"malformed: {exc}") from None
+    except RecursionError:
+        raise CheckpointError(p, "malformed: its data is nested too deeply") from None
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """:func:`read_checkpoint` as a dict of the :class:`Checkpoint` fields and ``version``."""
+    ck = read_checkpoint(path)
+    return {"version": CHECKPOINT_VERSION,
+            **{f.name: getattr(ck, f.name) for f in dataclasses.fields(Checkpoint)}}
+
+
+def _describe(data: Any) -> str:
+    """What a foreign checkpoint holds, in a few words."""
+    if isinstance(data, dict):
+        keys = sorted(map(str, data))
+        return f"a dict of {keys[:5]}{' ...' if len(keys) > 5 else ''}"
+    return f"a {type(data).__module__}.{type(data).__qualname__}"

@@ -1,0 +1,193 @@
+"""A run's figures drawn off its critical path: a worker process that imports the plotting stack
+(matplotlib, scipy.signal) and draws a made-up run's figures in memory (fonts, caches:
+together over a second) while the run steps, and draws the run's figures at the end while the
+run computes and writes its metrics.
+
+The runner starts a :class:`PlotWorker` when the run begins (a context manager: leaving it
+stops the worker), :meth:`PlotWorker.submit` s one :class:`PlotJob` when the trajectory is on
+disk, and :meth:`PlotWorker.wait` s before it returns, so the figures are there when the run
+is. The job is plain JSON on the worker's stdin (the name of a function of
+:mod:`snnctl.experiments.plots` and its keyword arguments); the worker runs exactly what
+:func:`run_plot_job` runs in process, so the figures are the same whichever draws them. If
+the worker cannot start or has died, the job runs in process (a dead worker's error is
+logged); if the job fails, :meth:`PlotWorker.wait` raises with the worker's error. Leaving
+the worker without waiting for a job (a failed or interrupted run) stops it at once (figures
+are written atomically: none is left half-written). The worker runs in its own session (a
+Ctrl-C at the terminal is the run's to handle), at a lower priority, and exits when its stdin
+closes, so it never outlives the run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, NamedTuple
+
+log = logging.getLogger(__name__)
+
+PLOT_FUNCTIONS = ("plot_run", "plot_returns")
+"""The functions of :mod:`snnctl.experiments.plots` a job may name."""
+WAIT_TIMEOUT_S = 600.0
+"""Longest wait for the worker's figures before it is stopped and the run fails."""
+ERROR_TAIL_CHARS = 4000
+"""How much of the worker's error output a failure reports."""
+SINGLE_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                      "NUMBA_NUM_THREADS")
+"""Environment variables set to 1 in the worker (the thread pools of its maths libraries:
+drawing gains nothing from more, and idle pool threads spin on the run's cores)."""
+WORKER_NICENESS = 10
+"""How much lower the worker's scheduling priority is than the run's (POSIX ``nice``)."""
+_BOOT = ("import sys; root = {root!r}; sys.path.pop(0); "
+         "sys.path.insert(0, root) if root not in sys.path else None; "
+         "from snnctl.runs.plot_worker import main; sys.exit(main())")
+"""The worker's ``-c`` program: the snnctl this process imported (not one in the working
+directory; its folder first on the path only if it is not on it already)."""
+
+
+class PlotJob(NamedTuple):
+    """One call of a plotting function: ``snnctl.experiments.plots.<function>(**kwargs)``."""
+
+    function: str
+    """One of :data:`PLOT_FUNCTIONS`."""
+    kwargs: dict[str, Any]
+    """Its keyword arguments, plain JSON (paths as strings)."""
+    needs_metrics: bool
+    """True if the function reads ``metrics.json`` (submit it only after that is written)."""
+
+
+def run_plot_job(function: str, kwargs: dict[str, Any]) -> None:
+    """Run one plot job in this process (the worker's and the fallback's one code path)."""
+    if function not in PLOT_FUNCTIONS:
+        raise ValueError(f"plot function {function!r} is unknown; allowed: {PLOT_FUNCTIONS}")
+    from snnctl.experiments import plots
+
+    getattr(plots, function)(**kwargs)
+
+
+class PlotWorker:
+    """The worker process of one run (see the module docstring); ``start=False``: no process,
+    the job runs in process when it is submitted."""
+
+    def __init__(self, start: bool = True) -> None:
+        self._errors: IO[bytes] | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._job: PlotJob | None = None
+        if not start:
+            return
+        env = dict(os.environ)
+        env.update({name: "1" for name in SINGLE_THREAD_VARS})
+        root = str(Path(__file__).resolve().parents[2])
+        if os.name == "posix":
+            detach: dict[str, Any] = {"start_new_session": True}
+        else:
+            detach = {"creationflags": getattr(subprocess, "CREATE_NEW_PROCESS_GROUP", 0)}
+        try:
+            self._errors = tempfile.TemporaryFile()
+            self._proc = subprocess.Popen([sys.executable, "-c", _BOOT.format(root=root)],
+                                          stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                          stderr=self._errors, env=env, **detach)
+        except OSError as exc:
+            log.warning("the plot worker did not start (%s); the figures are drawn in process",
+                        exc)
+            self._proc = None
+            self._read_errors()
+
+    def __enter__(self) -> PlotWorker:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def submit(self, job: PlotJob) -> None:
+        """Hand ``job`` to the worker (or run it here if the worker is not running)."""
+        self._job = job
+        proc = self._proc
+        if proc is not None and proc.poll() is None and proc.stdin is not None:
+            try:
+                proc.stdin.write(json.dumps({"function": job.function,
+                                             "kwargs": job.kwargs}).encode() + b"\n")
+                proc.stdin.close()
+                return
+            except OSError:                         # it died meanwhile: draw here instead
+                pass
+        if proc is not None:
+            code = proc.poll()
+            self.close()
+            log.warning("the plot worker ended (status %s) before its job; the figures are "
+                        "drawn in process. Its output: %s", code, self._last_errors or "none")
+        self._job = None
+        run_plot_job(job.function, job.kwargs)
+
+    def wait(self) -> None:
+        """Wait for the submitted job's figures; raises ``RuntimeError`` with the worker's
+        error if it failed."""
+        proc, job = self._proc, self._job
+        if proc is None or job is None:
+            return
+        try:
+            code = proc.wait(timeout=WAIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            code = None
+        self._proc = None
+        errors = self._read_errors()
+        if code != 0:
+            what = "timed out" if code is None else f"exited with status {code}"
+            raise RuntimeError(f"the plot worker {what} drawing {job.function}"
+                               f"({job.kwargs.get('run_dir')}):\n{errors}")
+        if errors:
+            sys.stderr.write(errors)               # its warnings, as if drawn in process
+
+    def close(self) -> None:
+        """Stop the worker now if it is still running (idempotent): a job not waited for is
+        abandoned (its figures are written atomically, so none is left half-written)."""
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+            if proc.stdin is not None:
+                try:
+                    proc.stdin.close()
+                except OSError:
+                    pass
+        self._read_errors()
+
+    _last_errors = ""
+
+    def _read_errors(self) -> str:
+        """The worker's error output so far (once; also kept in ``_last_errors``)."""
+        if self._errors is None:
+            return ""
+        self._errors.seek(0)
+        text = self._errors.read().decode(errors="replace")[-ERROR_TAIL_CHARS:]
+        self._errors.close()
+        self._errors = None
+        self._last_errors = text
+        return text
+
+
+def main() -> int:
+    """The worker: import the plotting stack and warm it up, then run the one job read from
+    stdin (none if stdin closes first)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(os, "nice"):
+        os.nice(WORKER_NICENESS)
+    from snnctl.experiments import plots
+
+    plots.warm_up()                                  # (the work done ahead of the job)
+    line = sys.stdin.readline()
+    if not line.strip():
+        return 0                                     # closed without a job
+    job = json.loads(line)
+    run_plot_job(str(job["function"]), dict(job["kwargs"]))
+    return 0
