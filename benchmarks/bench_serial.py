@@ -73,7 +73,7 @@ def measure(steps: int, warmup: int, controller: str, emulator_flags: list[str],
         ctl = RegionPolicyController(plant, dec)
     ctl.reset(batch=1)
     env_vars = {**os.environ, "PYTHONPATH": emulator_path}
-    emu = subprocess.Popen([sys.executable, "-m", "snnctl.hardware.emulator", "--exit-after-s",
+    emu = subprocess.Popen([sys.executable, "-m", "snnctl.cli.emulator", "--exit-after-s",
                             str(EMULATOR_LIFETIME_S), *emulator_flags],
                            stdout=subprocess.PIPE, text=True, env=env_vars)
     try:

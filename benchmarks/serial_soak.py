@@ -38,7 +38,7 @@ def soak_one(seed: int, steps: int, faults: list[str], resend_on_discard: bool) 
 
     plant, dec = PlantParams(), DecisionParams()
     ctl = RegionPolicyController(plant, dec)
-    emu = subprocess.Popen([sys.executable, "-m", "snnctl.hardware.emulator", "--seed",
+    emu = subprocess.Popen([sys.executable, "-m", "snnctl.cli.emulator", "--seed",
                             str(seed), "--exit-after-s", str(EMULATOR_LIFETIME_S), *faults],
                            stdout=subprocess.PIPE, text=True)
     error, done, episodes = None, 0, 1

@@ -1,4 +1,4 @@
-"""The paper's evaluation metrics (``shared/spec/metrics.md``) as pure functions.
+"""The evaluation metrics (the documentation's "Metrics" page) as pure functions.
 
 Every function takes every parameter explicitly (sampling rate, Welch segment length, window,
 overlap, detrending, cut-off, evaluation window, hold time, target half width): nothing relies
@@ -10,8 +10,8 @@ trajectory), not the noisy, quantised measurement the controller saw (``x_m``, `
 error signal is ``e_k(t) = true_k(t) - target_k(t)``, k in {x, y}, in metres, one sample per
 control step (sampling rate ``fs_hz`` = 1 / control period).
 
-Shapes: signals are 1-D ``(N,)`` per axis, or ``(N, 2)`` (x then y) where stated; time is the
-first dimension.
+Shapes: signals are 1-D ``(N,)`` per axis, or ``(N, A)`` (A axes: x then y on the plate,
+x alone on a ball-and-beam) where stated; time is the first dimension.
 """
 
 from __future__ import annotations
@@ -36,13 +36,22 @@ DB_PER_BEL = 10.0
 META_KEYS = ("seed", "controller", "mode", "completed")
 """Keys :func:`compute_metrics` requires in ``meta`` (any other meta keys are copied too)."""
 
-REQUIRED_METRIC_KEYS = (
-    "std_error_x_m", "std_error_y_m", "rms_radial_error_m", "hf_power_ratio_x",
-    "hf_power_ratio_y", "spectral_decay_x_db_dec", "spectral_decay_y_db_dec",
-    "time_to_target_s", "time_in_target_frac", "control_effort_rms_rad", "decision_us_p50",
-    "decision_us_p99", "steps", "seed", "controller", "mode", "completed",
-)
-"""Keys every ``metrics.json`` has (the run-folder contract of issue 4)."""
+AXES = ("x", "y")
+"""The plate's axes, in the order of an ``(N, 2)`` signal's columns."""
+
+
+def required_metric_keys(axes: tuple[str, ...] = AXES) -> tuple[str, ...]:
+    """The keys every ``metrics.json`` of a plant with these ``axes`` has."""
+    per_axis = [f"std_error_{a}_m" for a in axes] + ["rms_radial_error_m"]
+    per_axis += [f"hf_power_ratio_{a}" for a in axes]
+    per_axis += [f"spectral_decay_{a}_db_dec" for a in axes]
+    return (*per_axis, "time_to_target_s", "time_in_target_frac", "control_effort_rms_rad",
+            "decision_us_p50", "decision_us_p99", "steps", "seed", "controller", "mode",
+            "completed")
+
+
+REQUIRED_METRIC_KEYS = required_metric_keys()
+"""Keys every ``metrics.json`` of a plate run has."""
 
 HIGHER_IS_BETTER = ("time_in_target_frac",)
 """Metrics where a higher value is better (for every other one, lower is better or the
@@ -53,9 +62,16 @@ NON_METRIC_KEYS = ("steps", "seed", "controller", "mode", "completed", "params",
                    "wall_s", "backend")
 """Keys of a metrics dict that describe the run rather than score it (not averaged)."""
 
-TRAJECTORY_INPUTS = ("true_x_m", "true_y_m", "target_x_m", "target_y_m",
-                     "tilt_cmd_x_rad", "tilt_cmd_y_rad", "decision_us")
-"""Trajectory columns :func:`compute_metrics` reads."""
+
+
+def trajectory_inputs(axes: tuple[str, ...] = AXES) -> tuple[str, ...]:
+    """Trajectory columns :func:`compute_metrics` reads for these ``axes``."""
+    return (*(f"true_{a}_m" for a in axes), *(f"target_{a}_m" for a in axes),
+            *(f"tilt_cmd_{a}_rad" for a in axes), "decision_us")
+
+
+TRAJECTORY_INPUTS = trajectory_inputs()
+"""Trajectory columns :func:`compute_metrics` reads for the plate."""
 
 
 def _is_number(x: Any) -> bool:
@@ -193,27 +209,29 @@ def _as_1d(name: str, x: Any) -> np.ndarray:
     return a
 
 
-def _as_n2(name: str, x: Any) -> np.ndarray:
+def _as_na(name: str, x: Any) -> np.ndarray:
     a = np.asarray(x, dtype=np.float64)
-    if a.ndim != 2 or a.shape[1] != 2 or a.shape[0] == 0:
-        raise ValueError(f"{name} must have shape (N, 2) with N >= 1; got {a.shape}")
+    if a.ndim != 2 or a.shape[1] not in (1, 2) or a.shape[0] == 0:
+        raise ValueError(f"{name} must have shape (N, A) with N >= 1 and A (axes) 1 or 2; "
+                         f"got {a.shape}")
     return a
 
 
 def error_std_m(error_m: np.ndarray) -> np.ndarray:
-    """Population standard deviation (ddof 0) of the error ``(N, 2)`` per axis -> ``(2,)``, m."""
-    e = _as_n2("error_m", error_m)
+    """Population standard deviation (ddof 0) of the error ``(N, A)`` per axis -> ``(A,)``, m."""
+    e = _as_na("error_m", error_m)
     return e.std(axis=0, ddof=0)
 
 
 def radial_error_m(error_m: np.ndarray) -> np.ndarray:
-    """Distance to the target ``sqrt(e_x^2 + e_y^2)`` for errors ``(N, 2)`` -> ``(N,)``, m."""
-    e = _as_n2("error_m", error_m)
-    return np.hypot(e[:, 0], e[:, 1])
+    """Distance to the target for errors ``(N, A)`` -> ``(N,)``, m: ``sqrt(e_x^2 + e_y^2)``
+    on the plate, ``|e_x|`` on one axis."""
+    e = _as_na("error_m", error_m)
+    return np.hypot(e[:, 0], e[:, 1]) if e.shape[1] == 2 else np.abs(e[:, 0])
 
 
 def radial_error_stats_m(error_m: np.ndarray) -> tuple[float, float]:
-    """(mean, RMS) of the radial error of errors ``(N, 2)``, m."""
+    """(mean, RMS) of the radial error of errors ``(N, A)``, m."""
     r = radial_error_m(error_m)
     return float(r.mean()), float(np.sqrt(np.mean(r ** 2)))
 
@@ -221,10 +239,10 @@ def radial_error_stats_m(error_m: np.ndarray) -> tuple[float, float]:
 # ----------------------------------------------------------------------------------------
 # spectra
 def constant_axes(error_m: np.ndarray) -> np.ndarray:
-    """(2,) bool: the error ``(N, 2)`` of that axis is exactly constant (a ball resting in
+    """(A,) bool: the error ``(N, A)`` of that axis is exactly constant (a ball resting in
     the friction dead zone, no noise). Such a signal has no spectrum: detrending leaves only
     rounding residue (around 1e-69 m^2/Hz), whose HF ratio or decay would mean nothing."""
-    e = _as_n2("error_m", error_m)
+    e = _as_na("error_m", error_m)
     return np.ptp(e, axis=0) == 0
 
 
@@ -325,8 +343,9 @@ def spectral_decay_db_per_decade(f_hz: np.ndarray, psd: np.ndarray,
 # ----------------------------------------------------------------------------------------
 # target, effort, latency
 def in_target_mask(error_m: np.ndarray, target_half_width_m: float) -> np.ndarray:
-    """(N,) bool: both axes of the error ``(N, 2)`` within +-``target_half_width_m``."""
-    e = _as_n2("error_m", error_m)
+    """(N,) bool: every axis of the error ``(N, A)`` within +-``target_half_width_m`` (the
+    target region is a square on the plate, judged per axis)."""
+    e = _as_na("error_m", error_m)
     if not target_half_width_m > 0:
         raise ValueError(f"target_half_width_m={target_half_width_m!r} must be > 0")
     return np.all(np.abs(e) <= target_half_width_m, axis=1)
@@ -375,20 +394,21 @@ def time_in_target_frac(in_target: np.ndarray) -> float:
     return float(m.mean())
 
 
-def control_effort_rad(tilt_cmd_rad: np.ndarray) -> dict[str, float]:
-    """RMS of the commanded tilt ``(N, 2)`` and of its step-to-step change, rad.
+def control_effort_rad(tilt_cmd_rad: np.ndarray, axes: tuple[str, ...] = AXES
+                       ) -> dict[str, float]:
+    """RMS of the commanded tilt ``(N, A)`` and of its step-to-step change, rad.
 
-    Returns ``rms`` (over both axes and all steps), ``rms_x``, ``rms_y``, and ``change_rms``
-    (of ``cmd[k+1] - cmd[k]`` over both axes; 0 when N == 1).
+    Returns ``rms`` (over every axis and step), ``rms_<axis>`` per axis of ``axes``, and
+    ``change_rms`` (of ``cmd[k+1] - cmd[k]`` over every axis; 0 when N == 1).
     """
-    c = _as_n2("tilt_cmd_rad", tilt_cmd_rad)
+    c = _as_na("tilt_cmd_rad", tilt_cmd_rad)
+    if c.shape[1] != len(axes):
+        raise ValueError(f"tilt_cmd_rad has {c.shape[1]} axes; axes={axes!r}")
     d = np.diff(c, axis=0)
-    return {
-        "rms": float(np.sqrt(np.mean(c ** 2))),
-        "rms_x": float(np.sqrt(np.mean(c[:, 0] ** 2))),
-        "rms_y": float(np.sqrt(np.mean(c[:, 1] ** 2))),
-        "change_rms": float(np.sqrt(np.mean(d ** 2))) if d.shape[0] else 0.0,
-    }
+    out = {"rms": float(np.sqrt(np.mean(c ** 2)))}
+    out.update({f"rms_{a}": float(np.sqrt(np.mean(c[:, k] ** 2))) for k, a in enumerate(axes)})
+    out["change_rms"] = float(np.sqrt(np.mean(d ** 2))) if d.shape[0] else 0.0
+    return out
 
 
 def latency_stats_us(decision_us: np.ndarray, percentiles: tuple[float, ...]
@@ -420,15 +440,16 @@ def hf_key(axis: str, cutoff_hz: float) -> str:
 
 
 # ----------------------------------------------------------------------------------------
-def error_signal_m(traj: Mapping[str, np.ndarray]) -> np.ndarray:
-    """The error ``(N, 2)`` = true position - target, m, from trajectory columns."""
-    missing = [c for c in ("true_x_m", "true_y_m", "target_x_m", "target_y_m") if c not in traj]
+def error_signal_m(traj: Mapping[str, np.ndarray], axes: tuple[str, ...] = AXES
+                   ) -> np.ndarray:
+    """The error ``(N, A)`` = true position - target of each of ``axes``, m, from trajectory
+    columns."""
+    missing = [c for a in axes for c in (f"true_{a}_m", f"target_{a}_m") if c not in traj]
     if missing:
         raise ValueError(f"trajectory lacks column(s) {missing} needed for the error signal")
-    return np.stack([np.asarray(traj["true_x_m"], dtype=np.float64)
-                     - np.asarray(traj["target_x_m"], dtype=np.float64),
-                     np.asarray(traj["true_y_m"], dtype=np.float64)
-                     - np.asarray(traj["target_y_m"], dtype=np.float64)], axis=1)
+    return np.stack([np.asarray(traj[f"true_{a}_m"], dtype=np.float64)
+                     - np.asarray(traj[f"target_{a}_m"], dtype=np.float64) for a in axes],
+                    axis=1)
 
 
 def run_clock_s(n_steps: int, fs_hz: float) -> np.ndarray:
@@ -449,7 +470,8 @@ def _json_number(x: float | None) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def incomplete_metrics(meta: Mapping[str, Any], steps: int, reason: str) -> dict[str, Any]:
+def incomplete_metrics(meta: Mapping[str, Any], steps: int, reason: str,
+                       required: tuple[str, ...] = REQUIRED_METRIC_KEYS) -> dict[str, Any]:
     """A ``metrics.json`` body for a run that could not be scored (e.g. the ball fell before
     the evaluation window was long enough): every required metric ``None``,
     ``completed: False`` and ``error: reason``; the comparison lists such runs, never
@@ -457,7 +479,7 @@ def incomplete_metrics(meta: Mapping[str, Any], steps: int, reason: str) -> dict
     missing_meta = [k for k in META_KEYS if k not in meta]
     if missing_meta:
         raise ValueError(f"meta lacks key(s) {missing_meta}; required: {list(META_KEYS)}")
-    out: dict[str, Any] = {k: None for k in REQUIRED_METRIC_KEYS}
+    out: dict[str, Any] = {k: None for k in required}
     out.update(meta)
     out["steps"] = int(steps)
     out["completed"] = False
@@ -466,15 +488,17 @@ def incomplete_metrics(meta: Mapping[str, Any], steps: int, reason: str) -> dict
 
 
 def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
-                    meta: Mapping[str, Any]) -> dict[str, Any]:
-    """Every metric of ``shared/spec/metrics.md`` for one run.
+                    meta: Mapping[str, Any], axes: tuple[str, ...] = AXES) -> dict[str, Any]:
+    """Every metric of the evaluation (docs: "Metrics") for one run.
 
     Args:
-        traj: trajectory columns (see :mod:`snnctl.runs.files`), each ``(N,)``; reads
-            :data:`TRAJECTORY_INPUTS`. The error is true position - target.
+        traj: trajectory columns (see :mod:`snnctl.runfiles`), each ``(N,)``; reads
+            :func:`trajectory_inputs` of ``axes``. The error is true position - target.
         params: the evaluation parameters (recorded under ``"params"``).
         meta: run description, must hold :data:`META_KEYS` (``seed``, ``controller``,
             ``mode``, ``completed``); every meta key is copied into the result.
+        axes: the controlled axes (``("x", "y")`` on the plate, ``("x",)`` on a beam): the
+            per-axis metrics are those of these axes.
     Returns:
         JSON-able dict. Over the evaluation window (the last ``eval_window_frac`` of the
         steps): ``std_error_{x,y}_m``, ``mean_radial_error_m``, ``rms_radial_error_m``,
@@ -495,18 +519,18 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
     missing_meta = [k for k in META_KEYS if k not in meta]
     if missing_meta:
         raise ValueError(f"meta lacks key(s) {missing_meta}; required: {list(META_KEYS)}")
-    missing = [c for c in TRAJECTORY_INPUTS if c not in traj]
+    inputs = trajectory_inputs(axes)
+    missing = [c for c in inputs if c not in traj]
     if missing:
-        raise ValueError(f"trajectory lacks column(s) {missing}; required: "
-                         f"{list(TRAJECTORY_INPUTS)}")
-    lengths = {c: int(np.asarray(traj[c]).shape[0]) for c in TRAJECTORY_INPUTS}
-    n = lengths["true_x_m"]
+        raise ValueError(f"trajectory lacks column(s) {missing}; required: {list(inputs)}")
+    lengths = {c: int(np.asarray(traj[c]).shape[0]) for c in inputs}
+    n = lengths[inputs[0]]
     if len(set(lengths.values())) != 1:
         raise ValueError(f"trajectory columns have unequal lengths: {lengths}")
     if n < 1:
         raise ValueError("trajectory is empty; nothing to evaluate")
     p = params
-    err = error_signal_m(traj)
+    err = error_signal_m(traj, axes)
     if not np.all(np.isfinite(err)):
         raise ValueError("the error signal contains non-finite values")
     win = eval_window(n, p.eval_window_frac)
@@ -519,10 +543,11 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
                          f" steps or lower nperseg")
     out: dict[str, Any] = {}
     std = error_std_m(e_w)
-    out["std_error_x_m"], out["std_error_y_m"] = float(std[0]), float(std[1])
+    for k, axis in enumerate(axes):
+        out[f"std_error_{axis}_m"] = float(std[k])
     out["mean_radial_error_m"], out["rms_radial_error_m"] = radial_error_stats_m(e_w)
     flat_axes = constant_axes(e_w)
-    for k, axis in enumerate("xy"):
+    for k, axis in enumerate(axes):
         f, psd = welch_psd(e_w[:, k], p.fs_hz, p.nperseg, p.window, p.overlap_frac, p.detrend)
         flat = bool(flat_axes[k])
         hf = {fc: None if flat else _json_number(hf_power_ratio(f, psd, fc))
@@ -536,12 +561,12 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
     out["time_to_target_s"] = time_to_target_s(inside, run_clock_s(n, p.fs_hz), p.hold_s,
                                                p.fs_hz)
     out["time_in_target_frac"] = time_in_target_frac(inside[win])
-    cmd = np.stack([np.asarray(traj["tilt_cmd_x_rad"], dtype=np.float64),
-                    np.asarray(traj["tilt_cmd_y_rad"], dtype=np.float64)], axis=1)[win]
-    eff = control_effort_rad(cmd)
+    cmd = np.stack([np.asarray(traj[f"tilt_cmd_{a}_rad"], dtype=np.float64) for a in axes],
+                   axis=1)[win]
+    eff = control_effort_rad(cmd, axes)
     out["control_effort_rms_rad"] = eff["rms"]
-    out["control_effort_rms_x_rad"] = eff["rms_x"]
-    out["control_effort_rms_y_rad"] = eff["rms_y"]
+    for a in axes:
+        out[f"control_effort_rms_{a}_rad"] = eff[f"rms_{a}"]
     out["control_effort_change_rms_rad"] = eff["change_rms"]
     lat = latency_stats_us(np.asarray(traj["decision_us"]), p.latency_percentiles)
     for key, value in lat.items():
@@ -557,3 +582,11 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
         out[key] = value
     out["completed"] = bool(meta["completed"])
     return out
+
+
+def run_params(metrics: Mapping[str, object] | None) -> MetricsParams:
+    """The :class:`MetricsParams` recorded in a run's metrics (``"params"``), else defaults."""
+    params = metrics.get("params") if metrics else None
+    if isinstance(params, Mapping):
+        return MetricsParams.from_dict(params)
+    return MetricsParams()

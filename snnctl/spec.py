@@ -7,7 +7,6 @@ plain data.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -72,7 +71,12 @@ class RunSpec:
     starts in are visited many times."""
     episodes: int = 0
     """Stop after this many episodes (0: after ``steps`` steps only; ``steps`` bounds it)."""
-    plant: PlantParams = field(default_factory=PlantParams)
+    plant_kind: str = "plate"
+    """The kind of plant (``plant.kind``: :data:`snnctl.plants.PLANTS`), which owns the env,
+    the trajectory row, the metrics and the figures of the run."""
+    plant: Any = field(default_factory=PlantParams)
+    """The plant's parameters (its kind's dataclass: :class:`~snnctl.physics.params.
+    PlantParams` for the plate and the beam)."""
     task: Any = field(default_factory=dp.DecisionParams)
     """The task config: the plate's :class:`~snnctl.physics.decision.DecisionParams`, or
     another plant's (:class:`~snnctl.tasks.cartpole.CartPoleParams`)."""
@@ -130,18 +134,9 @@ class RunSpec:
             raise ValueError(f"snapshot_steps={list(snaps)!r} must be increasing steps in "
                              f"[1, steps={self.steps}]")
         object.__setattr__(self, "snapshot_steps", snaps)
-        if self.train.steps > 0 and (self.mode != "sim" or self.controller == "ppo"):
+        if self.train.steps > 0 and self.mode != "sim":
             raise ValueError(f"train.steps={self.train.steps} applies to a controller that "
-                             f"learns on the simulated plate (mode=sim); got mode={self.mode!r}"
-                             f", controller={self.controller!r} (PPO trains by "
-                             f"ppo.total_timesteps)")
+                             f"learns on the simulated plate (mode=sim); got mode={self.mode!r}")
         if self.episode_steps > 0 and self.mode == "serial":
             raise ValueError(f"episode_steps={self.episode_steps!r} applies to simulation only; "
                              f"a real plate's episodes end by serial.max_episode_steps")
-        eval_steps = int(math.ceil(self.steps * self.metrics.eval_window_frac))
-        if isinstance(self.task, dp.DecisionParams) and eval_steps < self.metrics.nperseg:
-            raise ValueError(
-                f"steps={self.steps} gives an evaluation window of {eval_steps} steps "
-                f"(eval.eval_window_frac={self.metrics.eval_window_frac}), shorter than the "
-                f"Welch segment eval.nperseg={self.metrics.nperseg}; raise steps or lower "
-                f"eval.nperseg")

@@ -18,6 +18,7 @@ import json
 import os
 import subprocess
 import sys
+import types
 import zipfile
 from pathlib import Path
 
@@ -28,17 +29,17 @@ import torch
 from snnctl.common import plaindata
 from snnctl.common.io import CheckpointError, safe_torch_load
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
-from snnctl.envs.state_io import (
+from snnctl.metrics import MetricsParams
+from snnctl.physics.state_io import (
     BIT_GENERATORS,
     generator_from_data,
     generator_to_data,
     plate_batch_from_data,
     plate_batch_to_data,
 )
-from snnctl.metrics import MetricsParams
+from snnctl.runfiles import read_trajectory_csv
 from snnctl.runs import checkpoint
 from snnctl.runs import session as runner
-from snnctl.runs.files import read_trajectory_csv
 from snnctl.snn.config import BDMSNNConfig
 
 PLANT = PlantParams(turbulence_rate_hz=1.0)
@@ -91,13 +92,22 @@ def format_1_names():
     classes = {obj.__qualname__: obj for obj, _ in legacy_globals()
                if isinstance(obj, type) and obj.__qualname__ in LEGACY_MODULES}
     saved = {name: cls.__module__ for name, cls in classes.items()}
+    stubs: dict[str, types.ModuleType] = {}
     for name, cls in classes.items():
-        cls.__module__ = LEGACY_MODULES[name][-1]   # the last: RunSpec's snnctl.runner
+        module = LEGACY_MODULES[name][-1]   # the last: RunSpec's snnctl.runner
+        cls.__module__ = module
+        if module not in sys.modules:       # (the pickler imports the module to find it)
+            stubs.setdefault(module, types.ModuleType(module))
+        if module in stubs:
+            setattr(stubs[module], name, cls)
+    sys.modules.update(stubs)
     try:
         yield
     finally:
         for name, cls in classes.items():
             cls.__module__ = saved[name]
+        for module in stubs:
+            del sys.modules[module]
 
 
 def format_1_spec(spec_obj):

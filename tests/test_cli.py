@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from snnctl.metrics import REQUIRED_METRIC_KEYS
-from snnctl.runs.files import TRAJECTORY_COLUMNS, read_trajectory_csv
+from snnctl.runfiles import TRAJECTORY_COLUMNS, read_trajectory_csv
 
 SHORT = ["steps=1100", "progress=none", "checkpoint_every=500"]
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "PYTHONUNBUFFERED": "1"}

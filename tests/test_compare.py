@@ -22,7 +22,7 @@ from snnctl.envs import BallOnPlateEnv
 from snnctl.experiments.compare import GroupSummary, Stat, main, mean_ci, read_overrides, verdict
 from snnctl.experiments.plots import FIGURE_FILES, plot_run
 from snnctl.metrics import MetricsParams, compute_metrics, incomplete_metrics
-from snnctl.runs.files import (
+from snnctl.runfiles import (
     TRAJECTORY_COLUMNS,
     evaluate_run,
     read_metrics_json,

@@ -25,7 +25,7 @@ from test_cli import snnctl
 from snnctl.experiments import curves
 from snnctl.experiments.compare import main as compare_main
 from snnctl.metrics import MetricsParams, compute_metrics
-from snnctl.runs.files import read_metrics_json, read_trajectory_csv
+from snnctl.runfiles import read_metrics_json, read_trajectory_csv
 
 SMALL = ["steps=600", "eval.nperseg=256", "ppo.n_steps=128", "ppo.n_epochs=2",
          "progress=none", "plots=false", "hydra/launcher=basic"]

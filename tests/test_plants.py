@@ -13,8 +13,8 @@ from test_runner import _Interrupter
 from snnctl.cli.app import preset
 from snnctl.envs import BallOnPlateVectorEnv, DecisionParams, PlantParams
 from snnctl.plants import episode_ends
+from snnctl.runfiles import CARTPOLE_COLUMNS, read_trajectory_csv
 from snnctl.runs import session as runner
-from snnctl.runs.files import CARTPOLE_COLUMNS, read_trajectory_csv
 from snnctl.snn import BDMSNNConfig
 from snnctl.tasks.cartpole import DEG, CartPoleParams, CartPoleTask, boxes, solved_at_episode
 

@@ -8,7 +8,7 @@ import numpy as np
 from snnctl.experiments.compare import main as compare_main
 from snnctl.experiments.plots import figure_psd, plot_run, psd_for_plot
 from snnctl.metrics import MetricsParams, compute_metrics, welch_psd
-from snnctl.runs.files import TRAJECTORY_COLUMNS, write_metrics_json, write_trajectory_csv
+from snnctl.runfiles import TRAJECTORY_COLUMNS, write_metrics_json, write_trajectory_csv
 
 N = 600
 PARAMS = MetricsParams(nperseg=256)

@@ -11,9 +11,9 @@ import pytest
 
 from snnctl.envs import DecisionParams, PlantParams
 from snnctl.metrics import MetricsParams, compute_metrics
+from snnctl.runfiles import read_trajectory_csv
 from snnctl.runs import checkpoint
 from snnctl.runs import session as runner
-from snnctl.runs.files import read_trajectory_csv
 
 METRICS = MetricsParams(nperseg=128)
 PLANT = PlantParams(turbulence_rate_hz=1.0)
@@ -163,7 +163,7 @@ def test_every_controller_goes_through_the_same_runner_and_files(tmp_path, contr
     """mode=ppo trains (a tiny budget here) then evaluates; every controller's run folder has
     the same files and metric keys."""
     from snnctl.metrics import REQUIRED_METRIC_KEYS
-    from snnctl.runs.files import TRAJECTORY_COLUMNS
+    from snnctl.runfiles import TRAJECTORY_COLUMNS
 
     cfg, ppo, mode = None, None, "sim"
     if controller == "ppo":

@@ -266,7 +266,7 @@ class Emulator:
         self.log_path = tmp_path / f"emu_{time.monotonic_ns()}.jsonl"
         self._offset, self._events = 0, []
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "snnctl.hardware.emulator", "--log", str(self.log_path),
+            [sys.executable, "-m", "snnctl.cli.emulator", "--log", str(self.log_path),
              "--exit-after-s", str(SUBPROCESS_TIMEOUT_S), *flags],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.path = self.proc.stdout.readline().strip()
@@ -769,8 +769,8 @@ def test_pty_silent_plate_through_the_runner_is_detected_in_time_and_keeps_every
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from snnctl.metrics import MetricsParams
+    from snnctl.runfiles import read_trajectory_csv
     from snnctl.runs import session as runner
-    from snnctl.runs.files import read_trajectory_csv
 
     decided_at, failed_at = [], []
     step = SerialPlateEnv.step

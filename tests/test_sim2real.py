@@ -149,7 +149,7 @@ TRANSFER_CONFIG = s2r.Sim2RealConfig(reference_decisions=200, candidate_decision
 def test_transfer_against_the_emulator_with_a_reality_gap(tmp_path):
     """The paper's transfer end to end over a pseudo-terminal: an emulator with 2 delay
     steps, double friction and 3x sensor noise; calibrate, then control with learning on."""
-    emu = subprocess.Popen([sys.executable, "-m", "snnctl.hardware.emulator", "--seed", "1",
+    emu = subprocess.Popen([sys.executable, "-m", "snnctl.cli.emulator", "--seed", "1",
                             "--delay-steps", "2", "--friction-scale", "2", "--noise-scale", "3",
                             "--exit-after-s", "120"], stdout=subprocess.PIPE, text=True)
     try:

@@ -26,13 +26,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
 
-from snnctl.controllers.base import as_batch
+from snnctl.controllers.base import Controller, ControllerKind
 from snnctl.physics import decision as dp
 from snnctl.physics.params import PlantParams
+from snnctl.spec import RunSpec
+from snnctl.tasks.plate import as_batch
 
 FLOAT = np.float64
 
@@ -195,7 +198,7 @@ class PDController:
         tilt = -self.kp_rad_m * (o[:, :2] - self.target) - self.kd_rad_s_m * o[:, 2:]
         return np.clip(tilt / self.plant.max_tilt_rad, -1.0, 1.0)
 
-    def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
+    def observe(self, obs_next: np.ndarray, env_reward: np.ndarray, info: Mapping[str, Any],
                 terminated: np.ndarray) -> None:
         pass
 
@@ -328,7 +331,7 @@ class LQRController:
                              "reset(batch)")
         return self.tilt_est_rad, self.queue_rad
 
-    def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
+    def observe(self, obs_next: np.ndarray, env_reward: np.ndarray, info: Mapping[str, Any],
                 terminated: np.ndarray) -> None:
         pass
 
@@ -346,3 +349,30 @@ class LQRController:
             np.asarray(state["tilt_est_rad"], dtype=FLOAT).copy()
         self.queue_rad = None if state["queue_rad"] is None else \
             np.asarray(state["queue_rad"], dtype=FLOAT).copy()
+
+
+class PDKind(ControllerKind):
+    """``controller=pd``: PD on the measured position and observed velocity."""
+
+    name: ClassVar[str] = "pd"
+    config_type: ClassVar[type | None] = PDConfig
+    plants: ClassVar[tuple[str, ...] | None] = ("plate",)
+
+    def build(self, spec: RunSpec, run_dir: Path | None) -> Controller:
+        return PDController(spec.plant, spec.task, spec.controller_config)
+
+
+class LQRKind(ControllerKind):
+    """``controller=lqr``: discrete LQR with servo-lag and delay states."""
+
+    name: ClassVar[str] = "lqr"
+    config_type: ClassVar[type | None] = LQRConfig
+    plants: ClassVar[tuple[str, ...] | None] = ("plate",)
+
+    def build(self, spec: RunSpec, run_dir: Path | None) -> Controller:
+        return LQRController(spec.plant, spec.task, spec.controller_config)
+
+
+PD_KIND = PDKind()
+"""The registered kinds (:data:`snnctl.controllers.base.CONTROLLERS`)."""
+LQR_KIND = LQRKind()

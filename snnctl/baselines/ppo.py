@@ -43,7 +43,7 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
-from snnctl.baselines.ppo_config import ACTIVATIONS, REWARDS, PPOConfig
+from snnctl.baselines.ppo_config import ACTIVATIONS, MODEL_FILE, REWARDS, PPOConfig
 from snnctl.common import plaindata
 from snnctl.common.io import (
     CheckpointError,
@@ -52,13 +52,13 @@ from snnctl.common.io import (
     read_user_file,
     safe_torch_load,
 )
-from snnctl.controllers.base import as_batch
-from snnctl.envs.ball_on_plate import BallOnPlateEnv, PlateBatch
+from snnctl.envs.ball_on_plate import BallOnPlateEnv
 from snnctl.physics import decision as dp
+from snnctl.physics.batch import PlateBatch
 from snnctl.physics.params import PlantParams
+from snnctl.runfiles import snapshot_dir, write_snapshot_record
+from snnctl.tasks.plate import as_batch
 
-MODEL_FILENAME = "ppo_model.zip"
-"""File name of the saved SB3 model inside the run folder."""
 TB_DIRNAME = "tb"
 """TensorBoard folder inside the run folder."""
 RECORD_FILE = "snnctl_ppo.json"
@@ -239,13 +239,11 @@ class SnapshotCallback(BaseCallback):
         self.run_dir, self.config, self.t_start = Path(run_dir), config, t_start
 
     def _save_due(self) -> None:
-        from snnctl.experiments.training import snapshot_dir, write_snapshot_record
-
         while self.pending and self.num_timesteps >= self.pending[0]:
             budget = self.pending.pop(0)
             folder = snapshot_dir(self.run_dir, budget)
             env_steps, wall_s = int(self.num_timesteps), time.perf_counter() - self.t_start
-            save_model(self.model, folder / MODEL_FILENAME, self.config,
+            save_model(self.model, folder / MODEL_FILE, self.config,
                        training={"env_steps": env_steps, "wall_s": wall_s})
             write_snapshot_record(folder, controller="ppo", seed=self.config.seed,
                                   budget=budget, env_steps=env_steps, wall_s=wall_s)
@@ -315,7 +313,7 @@ class PPOController:
             mean = policy.action_net(policy.mlp_extractor.forward_actor(features))
         return np.clip(mean.numpy().astype(np.float64), -1.0, 1.0)
 
-    def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
+    def observe(self, obs_next: np.ndarray, env_reward: np.ndarray, info: Mapping[str, Any],
                 terminated: np.ndarray) -> None:
         pass
 
@@ -382,7 +380,7 @@ def train_ppo(plant: PlantParams, decision: dp.DecisionParams, config: PPOConfig
                     progress_bar=progress_bar)
         training = {"env_steps": int(model.num_timesteps),
                     "wall_s": time.perf_counter() - t_start}
-        save_model(model, run_dir / MODEL_FILENAME, config, training=training)
+        save_model(model, run_dir / MODEL_FILE, config, training=training)
     finally:
         torch.set_num_threads(threads)
     controller = PPOController(model, training=training)
@@ -441,8 +439,6 @@ def read_model(data: bytes, path: Path, config: PPOConfig | None = None,
     objects) is never read. ``plant``/``decision`` set the spaces of the model's (unused)
     training env. Every problem is a :class:`~snnctl.common.io.CheckpointError` of ``path``.
     """
-    from snnctl.common import plaindata
-
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
         names = set(archive.namelist())

@@ -25,7 +25,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.env_util import make_vec_env
 
 from snnctl.baselines.ppo_config import ACTIVATIONS, PPOConfig
-from snnctl.tasks.cartpole import CartPoleParams, boxes, solved_at_episode
+from snnctl.envs.cartpole import CartPoleEnvParams
+from snnctl.tasks.cartpole import CartPoleParams, solved_at_episode
 
 Row = dict[str, Any]
 
@@ -42,12 +43,12 @@ class EpisodeRecorder(BaseCallback):
         self.max_episodes, self.stop_when_solved = int(max_episodes), stop_when_solved
         self.returns: list[float] = []
         self._running: np.ndarray = np.zeros(0)
-        self._obs: np.ndarray = np.zeros((0, 4))
+        self._episode: np.ndarray = np.zeros(0, dtype=np.int64)
+        """The episode each env is in (its episodes counted from 0)."""
         self._t = time.perf_counter()
         self.step_index = 0
 
     def _on_rollout_start(self) -> None:
-        self._obs = np.asarray(self.model._last_obs)
         self._t = time.perf_counter()
 
     def _on_step(self) -> bool:
@@ -62,15 +63,17 @@ class EpisodeRecorder(BaseCallback):
         per_env_us = (now - self._t) * 1e6 / max(len(rewards), 1)
         self._t = now
         self._running += rewards
-        states = boxes(self._obs, self.params)
+        if self._episode.shape != rewards.shape:
+            self._episode = np.zeros(rewards.shape, dtype=np.int64)
         for i in range(len(rewards)):
             # At a done the vector env returns the next episode's first observation; the
             # episode's last one is in the info.
             last = infos[i].get("terminal_observation", new_obs[i]) if dones[i] else new_obs[i]
             self.on_row({"step": self.step_index, "x_m": float(last[0]),
                          "x_dot_m_s": float(last[1]), "theta_rad": float(last[2]),
-                         "theta_dot_rad_s": float(last[3]), "state": int(states[i]),
-                         "action": int(actions[i]), "reward": float(rewards[i]),
+                         "theta_dot_rad_s": float(last[3]),
+                         "episode": int(self._episode[i]), "action": int(actions[i]),
+                         "env_reward": float(rewards[i]),
                          "done": bool(dones[i]), "env": i, "decision_us": per_env_us,
                          "failed": bool(dones[i] and not infos[i].get("TimeLimit.truncated",
                                                                       False))})
@@ -78,16 +81,16 @@ class EpisodeRecorder(BaseCallback):
             if dones[i]:
                 self.returns.append(float(self._running[i]))
                 self._running[i] = 0.0
-        self._obs = new_obs
+                self._episode[i] += 1
         if len(self.returns) >= self.max_episodes:
             return False
         return not (self.stop_when_solved
                     and solved_at_episode(np.array(self.returns), self.params) is not None)
 
 
-def make_cartpole_ppo(params: CartPoleParams, config: PPOConfig, seed: int) -> PPO:
+def make_cartpole_ppo(env: CartPoleEnvParams, config: PPOConfig, seed: int) -> PPO:
     """An untrained SB3 PPO (discrete actions) on ``config.n_envs`` CartPole envs."""
-    venv = make_vec_env(lambda: gym.make(params.env_id), n_envs=config.n_envs, seed=seed)
+    venv = make_vec_env(lambda: gym.make(env.env_id), n_envs=config.n_envs, seed=seed)
     policy_kwargs = dict(net_arch=dict(pi=list(config.net_arch_pi), vf=list(config.net_arch_vf)),
                          activation_fn=ACTIVATIONS[config.activation])
     return PPO("MlpPolicy", venv, learning_rate=config.learning_rate, n_steps=config.n_steps,
@@ -98,15 +101,15 @@ def make_cartpole_ppo(params: CartPoleParams, config: PPOConfig, seed: int) -> P
                device="cpu", verbose=0)
 
 
-def train_on_cartpole(params: CartPoleParams, config: PPOConfig, seed: int,
-                      on_row: Callable[[Row], None], max_episodes: int,
+def train_on_cartpole(env: CartPoleEnvParams, params: CartPoleParams, config: PPOConfig,
+                      seed: int, on_row: Callable[[Row], None], max_episodes: int,
                       stop_when_solved: bool = False) -> tuple[PPO, EpisodeRecorder]:
     """Train PPO for up to ``config.total_timesteps`` env steps or ``max_episodes`` episodes;
     every step goes to ``on_row``. Returns the model and the recorder (its ``returns``)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
-        model = make_cartpole_ppo(params, config, seed)
+        model = make_cartpole_ppo(env, config, seed)
         recorder = EpisodeRecorder(params, on_row, max_episodes, stop_when_solved)
         model.learn(total_timesteps=config.total_timesteps, callback=recorder)
     finally:

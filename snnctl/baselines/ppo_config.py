@@ -15,6 +15,8 @@ import torch
 
 from snnctl.common import plaindata
 
+MODEL_FILE = "ppo_model.zip"
+"""Name of the trained PPO model in a run folder (and of a snapshot's model)."""
 REWARDS = ("env", "error")
 """Training rewards: "env" = the env's shaped reward (sum of ``info["axis_reward"]``);
 "error" = the env reward minus ``error_penalty_per_m`` times the true radial error (m) per step

@@ -245,3 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         os.close(master)
         os.close(slave)
     return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

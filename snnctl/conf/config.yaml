@@ -1,10 +1,11 @@
-# snnctl's configuration. Every node's schema is a library dataclass (see snnctl/cli.py):
-# plant = snnctl.envs.PlantParams, task = snnctl.physics.decision.DecisionParams,
-# eval = snnctl.metrics.MetricsParams, controller = the chosen controller's config,
-# serial = snnctl.hardware.config.SerialConfig, ppo = snnctl.baselines.ppo.PPOConfig.
+# snnctl's configuration. Every node is typed by a library dataclass (the schemas are generated
+# from them: snnctl.cli.schemas): plant = its kind's parameters (plant.kind: plate, beam,
+# cartpole), task = its kind's decision problem (task.kind: plate, cartpole), controller = the
+# chosen controller's config, eval = snnctl.metrics.MetricsParams, serial =
+# snnctl.hardware.config.SerialConfig, ppo = snnctl.baselines.ppo_config.PPOConfig.
 defaults:
   - run_schema
-  - plant: default       # default | frictionless | turbulent | rig
+  - plant: default       # default | frictionless | turbulent | rig | beam | cartpole
   - task: paper          # the task: paper (default) | robust | cartpole
   - controller: bdm_snn  # bdm_snn | pd | lqr | ppo | region_policy
   - rule: null           # the BDM-SNN's learning rule: snnctl (its default) | braincog

@@ -1,10 +1,8 @@
-"""Controllers behind one protocol: the spiking BDM-SNN, and fixed reference policies.
+"""Controllers behind one protocol (:class:`~snnctl.controllers.base.Controller`) and the
+registry of their kinds (:data:`~snnctl.controllers.base.CONTROLLERS`): the spiking BDM-SNN
+(:mod:`.bdm_snn`), a fixed reference policy (:mod:`.region_policy`); the baselines (PPO, PD,
+LQR) are kinds of :mod:`snnctl.baselines`."""
 
-Baselines (PPO, PD, LQR) live in the top-level ``snnctl.baselines`` package and implement the same
-:class:`~snnctl.controllers.base.Controller` protocol.
-"""
+from snnctl.controllers.base import CONTROLLERS, Controller, ControllerKind
 
-from snnctl.controllers.base import Controller, RegionPolicyController, as_batch
-from snnctl.controllers.bdm_snn import BDMSNNController  # noqa: F401  (the spiking controller, issue 3)
-
-__all__ = ["Controller", "RegionPolicyController", "as_batch"]
+__all__ = ["CONTROLLERS", "Controller", "ControllerKind"]

@@ -1,39 +1,49 @@
-"""The controller protocol every controller implements (SNN, PPO, PD, LQR, reference).
+"""The controller protocol, what a kind of controller owns, and the registry of kinds.
 
-A controller maps a batch of observations ``(B, 4)`` = ``[x_m, y_m, vx_m_s, vy_m_s]`` (the
-env's observation: measured position, observed velocity) to a batch of actions ``(B, 2)`` in
-[-1, 1] (tilt command as a fraction of ``max_tilt_rad``, x then y). Online learners also take
-the per-axis reward of the step that followed their last action through :meth:`observe`.
+A controller maps a batch of observations to a batch of actions (the plate's: ``(B, 4)`` =
+``[x_m, y_m, vx_m_s, vy_m_s]`` to ``(B, 2)`` tilts as fractions of ``max_tilt_rad`` in
+[-1, 1]). After each step the closed loop hands it the step's outcome through
+:meth:`Controller.observe` (the next observation, the env's rewards, ``info``, whether the
+episode terminated); online learners learn from it.
+
+A *controller kind* (``controller=<name>``: :data:`CONTROLLERS`) owns what differs between
+controllers: its config dataclass, how it is built (fresh, restored from a checkpoint's state,
+or loaded from a model file of its own), whether it learns, which plants it runs on, what it
+records per step (the trajectory's controller columns) and what a run's ``metrics.json`` says
+about it. The loop, the run folders and the experiments call the kind; they never ask which
+controller it is.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any, Protocol, runtime_checkable
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
-from snnctl.physics import decision as dp
-from snnctl.physics.params import PlantParams
-from snnctl.tasks.plate import as_batch
+from snnctl.common.registry import Registry
+from snnctl.spec import RunSpec
 
 
 @runtime_checkable
 class Controller(Protocol):
-    """What the runner, the evaluator and the serial backend call."""
+    """What the closed loop, the evaluators and the serial plate call."""
 
     name: str
-    """Short name used in run folders and reports (e.g. ``"bdm_snn"``, ``"lqr"``)."""
+    """Short name used in run folders and reports (its kind's: ``"bdm_snn"``, ``"lqr"``)."""
 
     def reset(self, batch: int = 1, seed: int | None = None) -> None:
         """Start new episodes for ``batch`` plates; learned weights are kept."""
 
     def predict(self, obs: np.ndarray) -> np.ndarray:
-        """Actions ``(B, 2)`` in [-1, 1] for observations ``(B, 4)``."""
+        """Actions ``(B, ...)`` for observations ``(B, ...)``."""
 
-    def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
+    def observe(self, obs_next: np.ndarray, env_reward: np.ndarray, info: Mapping[str, Any],
                 terminated: np.ndarray) -> None:
-        """Per-axis rewards ``(B, 2)`` of the step after the last ``predict``; learners learn."""
+        """The outcome of the step after the last :meth:`predict`: the next observations
+        ``(B, ...)``, the env's rewards ``(B, N)`` (the plate's per axis), ``info`` and the
+        ``(B,)`` terminated flags; learners learn."""
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to reproduce the controller exactly (weights, rule state, RNG)."""
@@ -42,42 +52,102 @@ class Controller(Protocol):
         """Restore what :meth:`state_dict` returned."""
 
 
-class RegionPolicyController:
-    """A fixed (non-learning) policy over the per-axis discrete states.
+class ControllerKind:
+    """A kind of controller (module docstring). Subclasses set the class attributes and
+    :meth:`build`; the other methods' defaults fit a controller that neither learns nor
+    records anything of its own."""
 
-    Each axis takes the action ``policy[state]`` and the decoder's tilt magnitude of the
-    state's region. With the default policy (:func:`snnctl.physics.decision.correct_action`) this
-    is the hand-written reference of what the SNN should learn.
-    """
+    name: ClassVar[str] = ""
+    """``controller=<name>``."""
+    config_type: ClassVar[type | None] = None
+    """The dataclass of its ``controller.*`` fields (None: it has none)."""
+    learns: ClassVar[bool] = False
+    """It learns from rewards (so it can be trained, and has learning curves)."""
+    plants: ClassVar[tuple[str, ...] | None] = None
+    """The plant kinds it runs on (None: every plant)."""
+    own_trainer: ClassVar[bool] = False
+    """It trains with a trainer of its own (:meth:`train`), not in the closed loop."""
+    model_files: ClassVar[bool] = False
+    """``checkpoint=`` names a model file of its own format (:meth:`load_model`), not a
+    snnctl checkpoint (:meth:`restore` and the checkpoint's state)."""
 
-    name = "region_policy"
+    def build(self, spec: RunSpec, run_dir: Path | None) -> Controller:
+        """The controller of ``spec`` with fresh weights (a kind that trains at construction,
+        PPO, trains here and may write into ``run_dir``)."""
+        raise NotImplementedError
 
-    def __init__(self, plant: PlantParams, decision: dp.DecisionParams,
-                 policy: np.ndarray | None = None):
-        self.plant = plant
-        self.decision = decision
-        states = np.arange(decision.n_states)
-        self.policy = (dp.correct_action(states, decision) if policy is None
-                       else np.asarray(policy, dtype=np.int64))
-        if self.policy.shape != (decision.n_states,) or not np.isin(self.policy, (0, 1)).all():
-            raise ValueError(f"policy={policy!r} must give action 0 or 1 for each of the "
-                             f"{decision.n_states} states")
-        self.target = np.asarray(plant.target_m, dtype=np.float64)
+    def restore(self, spec: RunSpec) -> Controller:
+        """A controller of ``spec`` for a checkpoint's state to be loaded into (nothing is
+        trained or written)."""
+        return self.build(spec, None)
 
-    def reset(self, batch: int = 1, seed: int | None = None) -> None:
-        pass
+    def load_model(self, spec: RunSpec, path: Path) -> Controller:
+        """The controller in a model file of this kind's own format at ``path`` (a run
+        folder or file); only for a kind with :attr:`model_files`."""
+        raise NotImplementedError(f"controller={self.name} is loaded from snnctl checkpoints")
 
-    def predict(self, obs: np.ndarray) -> np.ndarray:
-        o = as_batch(obs)
-        state = dp.discretise(o[:, :2] - self.target, o[:, 2:], self.decision)
-        tilt = dp.decode_action(self.policy[state], state, self.decision)
-        return np.clip(tilt / self.plant.max_tilt_rad, -1.0, 1.0)
+    def with_checkpoint_config(self, spec: RunSpec, state: Mapping[str, Any]
+                               ) -> tuple[RunSpec, list[str]]:
+        """``spec`` with the controller config that a checkpoint's controller ``state`` was
+        made with, and the fields in which ``spec``'s differed (default: unchanged)."""
+        return spec, []
 
-    def observe(self, axis_reward, info, terminated) -> None:
-        pass
+    def learning_config(self, config: Any, flag: bool) -> Any:
+        """Its config with online learning on or off (default: the config unchanged)."""
+        return config
 
-    def state_dict(self) -> dict[str, Any]:
-        return {"policy": self.policy.copy()}
+    def training_key(self, spec: RunSpec, seed: int, budgets: tuple[int, ...]) -> tuple:
+        """What decides the outcome of :meth:`train` (the cache key's material)."""
+        raise NotImplementedError(f"controller={self.name} is trained in the closed loop")
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        self.policy = np.asarray(state["policy"], dtype=np.int64)
+    def train(self, spec: RunSpec, seed: int, budgets: tuple[int, ...], entry: Path) -> None:
+        """Train from fresh weights with ``seed`` up to the largest of ``budgets``, with a
+        snapshot at each (``snapshots/<budget>/`` of ``entry``); only with
+        :attr:`own_trainer`."""
+        raise NotImplementedError(f"controller={self.name} is trained in the closed loop")
+
+    def is_learning(self, controller: Controller) -> bool:
+        """Its online learning is on (default: it has none)."""
+        return False
+
+    def set_learning(self, controller: Controller, flag: bool) -> None:
+        """Switch its online learning on or off (a kind that does not learn: nothing)."""
+
+    def record(self, controller: Controller) -> dict[str, np.ndarray]:
+        """What it saw and did on the last step, for the trajectory: ``(B,)`` arrays per
+        plate and ``(B, N)`` per network (:meth:`snnctl.plants.base.Plant.record_columns`
+        names the columns). Default: nothing."""
+        return {}
+
+    def meta(self, controller: Controller) -> dict[str, Any]:
+        """What a run's ``metrics.json`` states about the controller (default: nothing)."""
+        return {}
+
+    def runs_as_training(self, episodic: bool) -> bool:
+        """Its run on a plant (``episodic``: scored by episodes) is its own training
+        (:meth:`train_as_run`) rather than the closed loop (default: never)."""
+        return False
+
+    def train_as_run(self, spec: RunSpec, on_row: Callable[[dict[str, Any]], None],
+                     max_episodes: int, run_dir: Path) -> dict[str, Any]:
+        """Train, every step going to ``on_row`` as a trajectory row, saving the model into
+        ``run_dir``; returns what ``metrics.json`` adds about the training."""
+        raise NotImplementedError(f"controller={self.name} runs in the closed loop")
+
+    def check(self, spec: RunSpec) -> None:
+        """Refuse (``ValueError``, one line) a spec this controller cannot run."""
+        if self.plants is not None and spec.plant_kind not in self.plants:
+            raise ValueError(f"controller={self.name!r} runs on the plant kinds "
+                             f"{list(self.plants)}, not {spec.plant_kind!r}")
+        if spec.train.steps > 0 and not self.learns:
+            raise ValueError(f"train.steps={spec.train.steps}: controller={self.name!r} does "
+                             f"not learn")
+
+
+CONTROLLERS: Registry[ControllerKind] = Registry("controller")
+"""The controller kinds by name; the built-in ones are imported when first looked up."""
+CONTROLLERS.register("bdm_snn", "snnctl.controllers.bdm_snn:KIND")
+CONTROLLERS.register("region_policy", "snnctl.controllers.region_policy:KIND")
+CONTROLLERS.register("pd", "snnctl.baselines.classical:PD_KIND")
+CONTROLLERS.register("lqr", "snnctl.baselines.classical:LQR_KIND")
+CONTROLLERS.register("ppo", "snnctl.baselines.ppo_kind:KIND")

@@ -21,18 +21,19 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import torch
 
-from snnctl.common.io import atomic_torch_save
+from snnctl.controllers.base import Controller, ControllerKind
 from snnctl.physics import decision as dp
 from snnctl.physics.params import PlantParams
 from snnctl.snn.bdm import BDMSNN, Decision
 from snnctl.snn.config import BDMSNNConfig
 from snnctl.snn.nograd import no_grad
 from snnctl.snn.rstdp import make_rule
+from snnctl.spec import RunSpec
 from snnctl.tasks import Task, make_task
 
 RUN_ONLY_FIELDS = ("backend", "learn")
@@ -128,17 +129,30 @@ class BDMSNNController:
             self._credit = np.zeros(n, dtype=bool)
             """(B*N,) the current hold's decision may be credited."""
             self._wait = np.zeros(n, dtype=bool)
-            """(B*N,) the last step's shaped reward waits for the next potential."""
+            """(B*N,) a shaped reward waiting for the next potential: only in the state of a
+            checkpoint written by an snnctl that completed it at the next decision (this one
+            completes it in :meth:`observe`); :meth:`predict` completes it then."""
             self._phi = np.zeros(n)
             """(B*N,) the potential of the last encoded state."""
+            self._next: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+            """(observation, states, potentials) of :meth:`observe`'s next observation, for
+            :meth:`predict` on the same observation (None: none kept)."""
             self._i = 0
             """Steps of the current hold so far (holds are in step across the batch)."""
             self._decided = False
+            self._seen = np.zeros((self.n_plates, self.n_networks), dtype=np.int64)
+            """(B, N) the state each network's action of the last step was decided in."""
+            self._decided_now = np.zeros(self.n_plates, dtype=bool)
+            """(B,) the last step began with a decision."""
+            self._step_reward = np.full((self.n_plates, self.n_networks), np.nan)
+            """(B, N) the reward of the last step as the rule receives it (undiscounted; NaN
+            where the step is not credited)."""
             return
         self.task.reset(self.n_plates, rows.reshape(-1, self.n_networks)[:, 0])
         self._acc[rows] = 0.0
         self._credit[rows] = False
         self._wait[rows] = False
+        self._next = None
         self._hold.reshape(-1, 2)[rows] = 0
         self._holding &= ~rows.reshape(-1, self.n_networks)[:, 0]
 
@@ -185,19 +199,37 @@ class BDMSNNController:
         if n_obs != self.n_plates:
             raise ValueError(f"got {n_obs} observations for {self.n_plates} plates; "
                              f"call reset(batch={n_obs}) first")
-        states, phi = self.task.encode(obs)
+        states, phi = self._encode(obs)
         if phi is not None:
-            phi = phi.reshape(-1)
-            if np.count_nonzero(self._wait):      # (cheaper than .any() when small)
-                f = self.task.shaped_reward(self._phi.reshape(-1, self.n_networks),
-                                            phi.reshape(-1, self.n_networks),
-                                            self.config.td_discount).reshape(-1)
-                self._acc += np.where(self._wait, self._weight(self._i - 1) * f, 0.0)
+            if np.count_nonzero(self._wait):      # (a checkpoint's; cheaper than .any())
+                self._complete_shaped(self._wait, phi)
                 self._wait[:] = False
             self._phi = phi
-        if not self._decided or self._i >= self.task.hold_steps:
+        decide = not self._decided or self._i >= self.task.hold_steps
+        if decide:
             self._decide(states)
+        self._decided_now[:] = decide
+        self._seen = self._hold[..., 1].copy()
         return self.task.act(self._hold[..., 0], self._hold[..., 1], self._holding)
+
+    def _encode(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(B, N) states and (B*N,) potentials (None: not a shaped task) of ``obs``: those
+        :meth:`observe` computed when ``obs`` is its next observation (the task's state has
+        not changed since), else encoded now."""
+        kept, self._next = self._next, None
+        if kept is not None and np.array_equal(np.asarray(obs), kept[0]):
+            return kept[1], kept[2]
+        states, phi = self.task.encode(obs)
+        return states, (None if phi is None else phi.reshape(-1))
+
+    def _complete_shaped(self, rows: np.ndarray, phi: np.ndarray) -> np.ndarray:
+        """Add the potential-based reward of the last step to the hold's sum in ``rows``
+        (B*N,) given the potentials ``phi`` (B*N,) of the state it led to; returns it."""
+        f = self.task.shaped_reward(self._phi.reshape(-1, self.n_networks),
+                                    phi.reshape(-1, self.n_networks),
+                                    self.config.td_discount).reshape(-1)
+        self._acc += np.where(rows, self._weight(self._i - 1) * f, 0.0)
+        return f
 
     def _weight(self, i: int) -> float:
         """gamma^i: the weight of the hold's i-th step reward."""
@@ -221,10 +253,12 @@ class BDMSNNController:
         self._decided = True
 
     @no_grad
-    def observe(self, axis_reward: np.ndarray, info: Mapping[str, Any],
+    def observe(self, obs_next: np.ndarray, axis_reward: np.ndarray, info: Mapping[str, Any],
                 terminated: np.ndarray) -> None:
-        """The env's answer to the last :meth:`predict`: per-network rewards (B, N) (the
-        plate's ``info["axis_reward"]``), ``info`` and the (B,) terminated flags."""
+        """The env's answer to the last :meth:`predict`: the next observations (B, ...),
+        per-network rewards (B, N) (the plate's ``info["axis_reward"]``), ``info`` and the
+        (B,) terminated flags. A potential-based reward is completed from the next
+        observation's potential here, so that the step's reward is known when it ends."""
         N = self.n_networks
         term = np.asarray(terminated, dtype=bool).reshape(-1)
         if term.shape[0] != self.n_plates:
@@ -243,17 +277,33 @@ class BDMSNNController:
         if predicted is not None:   # an observation predicted through a serial-line gap
             self._credit &= np.repeat(~np.asarray(predicted, dtype=bool).reshape(-1), N)
         w = self._weight(self._i)
+        step_reward = r.reshape(-1).copy()
         if self.task.shaped:
-            self._acc += np.where(term_rows, w * r.reshape(-1), 0.0)
-            self._wait = self._credit & ~term_rows
+            self._acc += np.where(term_rows, w * step_reward, 0.0)
+            waiting = self._credit & ~term_rows
         else:
-            self._acc += w * r.reshape(-1)
+            self._acc += w * step_reward
         self._i += 1
+        step_reward[~self._credit] = np.nan
         if np.count_nonzero(term):
             if self.config.learn:
                 self.rule.reward(self._acc, self._credit & term_rows, terminal=term_rows)
             self.rule.reset_state(torch.from_numpy(term_rows))
             self._new_episodes(term_rows)
+        if self.task.shaped and np.count_nonzero(waiting):
+            states, potential = self.task.encode(obs_next)
+            if potential is None:
+                raise ValueError(f"the shaped task {self.task.name!r} gave no potential")
+            phi = potential.reshape(-1)
+            f = self._complete_shaped(waiting, phi)
+            step_reward = np.where(waiting, f, step_reward)
+            self._next = (np.array(obs_next, copy=True), states, phi)
+        self._step_reward = step_reward.reshape(-1, N)
+
+    def last_step(self) -> dict[str, np.ndarray]:
+        """What the networks saw and did on the last step (:class:`BDMSNNKind`): ``state``
+        (B, N), ``decided`` (B,), ``reward`` (B, N)."""
+        return {"state": self._seen, "decided": self._decided_now, "reward": self._step_reward}
 
     # --- state --------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -281,8 +331,8 @@ class BDMSNNController:
         _, differ = checkpoint_config(state, self.config)
         if differ:
             raise ValueError(f"state_dict config differs from this controller's config in "
-                             f"{differ}; build the controller with BDMSNNController.load(path) "
-                             f"(or the run's own config) instead")
+                             f"{differ}; build the controller with the run's own config "
+                             f"(snnctl.runs.session.load_trained) instead")
         task_differ = _differing(dataclasses.asdict(self.decision), dict(state["decision"]),
                                  type(self.decision))
         if task_differ:
@@ -315,24 +365,6 @@ class BDMSNNController:
         else:                          # the paper's flow: each step's reward was delivered
             self._decided = bool(self.rule.has_decision.any())
             self._i = 1
-
-    def save(self, path: str | Path) -> Path:
-        """Checkpoint (atomic): plant, decision and network config, and :meth:`state_dict`."""
-        return atomic_torch_save(path, {"plant": dataclasses.asdict(self.plant),
-                                        "state": self.state_dict()})
-
-    @classmethod
-    def load(cls, path: str | Path) -> BDMSNNController:
-        """A controller rebuilt from :meth:`save`; it continues exactly where it was saved."""
-        blob = torch.load(path, weights_only=True)
-        st = blob["state"]
-        plant = PlantParams(**blob["plant"])
-        decision = dp.DecisionParams(**st["decision"])
-        known = {f.name for f in dataclasses.fields(BDMSNNConfig)}
-        config = BDMSNNConfig(**{k: v for k, v in st["config"].items() if k in known})
-        ctl = cls(plant, decision, config, seed=int(st["seed"]))
-        ctl.load_state_dict(st)
-        return ctl
 
     # --- diagnostics --------------------------------------------------------------------------
     def weights(self) -> dict[str, np.ndarray]:
@@ -373,3 +405,47 @@ class BDMSNNController:
         if self._last is None:
             return np.zeros((0, self.n_networks), dtype=bool)
         return self._last.silent.cpu().numpy().reshape(-1, self.n_networks)
+
+
+class BDMSNNKind(ControllerKind):
+    """``controller=bdm_snn``: the spiking controller, learning online (``controller.learn``).
+
+    It records, per step, the state each network's action was decided in (``state``;
+    predicted over the command delay under ``task.predict_delay``), whether the step began
+    with a decision (``decided``; a decision holds ``task.hold_steps`` steps), and the reward
+    its rule received for the step (``reward``: undiscounted; under ``task.reward=potential``
+    the potential-based reward; NaN on a step that is not credited, an autoreset's or a
+    serial-line gap's). Loaded from a checkpoint, it takes the checkpoint's network and rule
+    config (all but :data:`RUN_ONLY_FIELDS`).
+    """
+
+    name: ClassVar[str] = "bdm_snn"
+    config_type: ClassVar[type | None] = BDMSNNConfig
+    learns: ClassVar[bool] = True
+
+    def build(self, spec: RunSpec, run_dir: Path | None) -> Controller:
+        return BDMSNNController(spec.plant, spec.task, spec.controller_config, seed=spec.seed)
+
+    def with_checkpoint_config(self, spec: RunSpec, state: Mapping[str, Any]
+                               ) -> tuple[RunSpec, list[str]]:
+        config, differ = checkpoint_config(state, spec.controller_config)
+        return dataclasses.replace(spec, controller_config=config), differ
+
+    def learning_config(self, config: Any, flag: bool) -> Any:
+        return config.replace(learn=bool(flag))
+
+    def is_learning(self, controller: Controller) -> bool:
+        return bool(cast(BDMSNNController, controller).config.learn)
+
+    def set_learning(self, controller: Controller, flag: bool) -> None:
+        cast(BDMSNNController, controller).set_learning(flag)
+
+    def record(self, controller: Controller) -> dict[str, np.ndarray]:
+        return cast(BDMSNNController, controller).last_step()
+
+    def meta(self, controller: Controller) -> dict[str, Any]:
+        return {"backend": cast(BDMSNNController, controller).backend}
+
+
+KIND = BDMSNNKind()
+"""The registered kind (:data:`snnctl.controllers.base.CONTROLLERS`)."""

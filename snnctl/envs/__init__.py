@@ -1,7 +1,8 @@
 """Simulated ball-on-plate: parameters, the one physics step, observers, the decision problem
 and the Gymnasium environments."""
 
-from snnctl.envs.ball_on_plate import BallOnPlateEnv, BallOnPlateVectorEnv, PlateBatch, make_params
+from snnctl.envs.ball_on_plate import BallOnPlateEnv, BallOnPlateVectorEnv, make_params
+from snnctl.physics.batch import PlateBatch
 from snnctl.physics.decision import DecisionParams, axis_reward, decode_action, discretise
 from snnctl.physics.observer import ObserverState, observer_init, observer_update
 from snnctl.physics.params import PlantParams

@@ -9,6 +9,7 @@ interrupted run resumes bit for bit. Nothing of the env's dynamics is changed.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -16,10 +17,33 @@ import numpy as np
 import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
-from snnctl.envs.state_io import generator_from_data, generator_to_data
+from snnctl.physics.state_io import generator_from_data, generator_to_data
 
 STATE_KEYS = ("state", "steps_beyond_terminated", "elapsed_steps", "np_random")
 """Keys of :meth:`CartPoleRun.get_state`."""
+CONTROL_PERIOD_S = 0.02
+"""Gymnasium's CartPole time step (its ``tau``), s: one decision every 20 ms, 50 Hz."""
+ENV_IDS = ("CartPole-v1", "CartPole-v0")
+"""The Gymnasium ids a CartPole plant runs (the same dynamics: v1 ends an episode after 500
+steps and solves at a mean return of 475, v0 after 200 and 195)."""
+
+
+@dataclass(frozen=True)
+class CartPoleEnvParams:
+    """The CartPole plant (``plant=cartpole``): which of Gymnasium's CartPole envs, unmodified.
+    """
+
+    env_id: str = "CartPole-v1"
+    """The Gymnasium env, one of :data:`ENV_IDS`."""
+
+    def __post_init__(self) -> None:
+        if self.env_id not in ENV_IDS:
+            raise ValueError(f"env_id={self.env_id!r} is not allowed; allowed: {ENV_IDS}")
+
+    @property
+    def control_period_s(self) -> float:
+        """The env's time step, s (Gymnasium's ``tau``)."""
+        return CONTROL_PERIOD_S
 
 
 def _time_limit(env: gym.Env) -> Any:
@@ -69,6 +93,8 @@ class CartPoleRun(gym.Wrapper):
         inner.np_random = generator_from_data(data["np_random"], "CartPole np_random")
 
 
-def make_cartpole(env_id: str) -> CartPoleRun:
-    """``gymnasium.make(env_id)`` (CartPole-v1: 500-step episodes) with plain-data state."""
-    return CartPoleRun(gym.make(env_id))
+def make_cartpole(params: CartPoleEnvParams) -> CartPoleRun:
+    """``gymnasium.make(params.env_id)`` (CartPole-v1: 500-step episodes) with plain-data
+    state."""
+    return CartPoleRun(gym.make(params.env_id))
+

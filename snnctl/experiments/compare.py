@@ -43,21 +43,17 @@ Written into ``--out``:
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import math
-import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from snnctl.common.io import atomic_write_text
-from snnctl.experiments.plots import psd_for_plot, run_params, write_overlay_figures
 from snnctl.experiments.records import (  # noqa: F401 (re-exported: the comparison's public names since it began)
     BASE_GROUP_KEY,
     MISSING_VALUE,
@@ -74,17 +70,24 @@ from snnctl.experiments.records import (  # noqa: F401 (re-exported: the compari
     lookup,
     read_overrides,
 )
-from snnctl.metrics import HIGHER_IS_BETTER, NON_METRIC_KEYS, REQUIRED_METRIC_KEYS
-from snnctl.runs.files import HYDRA_DIR, METRICS_FILE, TRAJECTORY_FILE
+from snnctl.experiments.stats import (
+    TRAINING_KEYS,
+    Stat,
+    is_metric_value,
+    mean_ci,
+    metric_names,
+    stat_columns,
+)
+from snnctl.metrics import HIGHER_IS_BETTER, run_params
+from snnctl.plants.base import PLANTS
+from snnctl.plants.plate_figures import ComparedGroup
+from snnctl.runfiles import HYDRA_DIR, METRICS_FILE, TRAJECTORY_FILE
 
 CONFIDENCE = 0.95
 """Confidence level of the intervals of the mean across seeds (Student t)."""
 EXPERIMENT_COMPARISON = "comparison"
 """``experiment`` of the comparison's rows of ``summary.csv`` (the curves' rows:
 ``learning_curve``)."""
-TRAINING_KEYS = ("train_env_steps", "train_wall_s")
-"""Metrics keys stating the training a run's controller had (:func:`snnctl.experiments.training.
-run_meta`): tabulated first, no verdict."""
 NO_VERDICT = TRAINING_KEYS
 """Tabulated keys that get no verdict (they describe the rows, they do not score them)."""
 MM = 1000.0
@@ -99,15 +102,6 @@ MAIN_COLUMNS = (
     ("time_in_target_frac", "in target", 1.0), ("time_to_target_s", "time to target (s)", 1.0),
     ("failures", "falls per run", 1.0), ("decision_us_p50", "decision p50 (µs)", 1.0))
 """The main table of ``summary.md``: (metric, heading, scale)."""
-
-
-@dataclass
-class Stat:
-    """Mean across runs with the half width of its confidence interval; n runs had a value."""
-
-    mean: float | None
-    ci_half: float | None
-    n: int
 
 
 @dataclass
@@ -130,41 +124,6 @@ class GroupSummary:
 
 # ----------------------------------------------------------------------------------------
 # statistics
-def mean_ci(values: Sequence[float | None], confidence: float) -> Stat:
-    """Mean and half width of the Student-t confidence interval of the mean.
-
-    ``None`` entries and non-finite values are left out (``n`` counts the rest); the half width
-    is ``None`` with fewer than 2 values, the mean ``None`` with none.
-    """
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence={confidence!r} must be in (0, 1)")
-    v = np.array([float(x) for x in values if x is not None and math.isfinite(float(x))])
-    n = int(v.size)
-    if n == 0:
-        return Stat(None, None, 0)
-    mean = float(v.mean())
-    if n < 2:
-        return Stat(mean, None, n)
-    t = float(stats.t.ppf(0.5 + confidence / 2, df=n - 1))
-    return Stat(mean, t * float(v.std(ddof=1)) / math.sqrt(n), n)
-
-
-def _is_metric_value(v: Any) -> bool:
-    return v is None or (isinstance(v, (int, float)) and not isinstance(v, bool))
-
-
-def metric_names(records: Sequence[RunRecord]) -> list[str]:
-    """Metrics to tabulate: numeric (or null) keys of the runs' metrics, excluding run
-    descriptors (:data:`~snnctl.metrics.NON_METRIC_KEYS`); required keys first."""
-    names = set()
-    for rec in records:
-        for k, v in rec.metrics.items():
-            if k not in NON_METRIC_KEYS and _is_metric_value(v):
-                names.add(k)
-    first = [k for k in TRAINING_KEYS + REQUIRED_METRIC_KEYS if k in names]
-    return first + sorted(names - set(first))
-
-
 def summarise(records: Sequence[RunRecord], keys: Sequence[str], confidence: float
               ) -> tuple[list[GroupSummary], list[str]]:
     """Group the ok runs by ``keys`` and compute each metric's mean and CI per group.
@@ -183,7 +142,7 @@ def summarise(records: Sequence[RunRecord], keys: Sequence[str], confidence: flo
         found[rec.group] = found.get(rec.group, 0) + 1
     groups = []
     for g, runs in by_group.items():
-        st = {m: mean_ci([r.metrics.get(m) if _is_metric_value(r.metrics.get(m)) else None
+        st = {m: mean_ci([r.metrics.get(m) if is_metric_value(r.metrics.get(m)) else None
                           for r in runs], confidence) for m in names}
         groups.append(GroupSummary(g, group_label(keys, g), runs, st, found[g]))
     groups.sort(key=lambda s: s.label)
@@ -244,16 +203,6 @@ def _csv_text(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     for r in rows:
         w.writerow(["" if v is None else (repr(v) if isinstance(v, float) else v) for v in r])
     return buf.getvalue()
-
-
-def stat_columns(stats: Mapping[str, Stat], names: Sequence[str]) -> dict[str, Any]:
-    """The metric columns of a ``summary.csv`` row: per metric ``<metric>`` (the mean),
-    ``<metric>_ci95`` (the CI half width) and ``<metric>_n`` (values), in ``names`` order."""
-    row: dict[str, Any] = {}
-    for m in names:
-        s = stats[m]
-        row[m], row[f"{m}_ci95"], row[f"{m}_n"] = s.mean, s.ci_half, s.n
-    return row
 
 
 def comparison_rows(groups: Sequence[GroupSummary], keys: Sequence[str],
@@ -366,6 +315,10 @@ def summary_md(groups: Sequence[GroupSummary], keys: Sequence[str], names: Seque
     return "\n".join(lines)
 
 
+DEFAULT_PLANT_KIND = "plate"
+"""The plant kind of a run whose ``metrics.json`` names none (written before runs named it)."""
+
+
 def _seed_order(rec: RunRecord) -> tuple[float, str, str]:
     """Sort key: numeric seeds in numeric order, then others, then by path."""
     seed = rec.metrics.get("seed")
@@ -382,51 +335,29 @@ def _trajectory(rec: RunRecord) -> dict[str, np.ndarray]:
 
 
 def _figures(out: Path, groups: Sequence[GroupSummary]) -> tuple[list[Path], list[str]]:
-    """Overlay figures: a representative run per group, and each group's mean PSD."""
-    notes: list[str] = []
+    """The overlay figures of the groups' plant kind (its :meth:`comparison_figures`): a
+    representative run per group, and each group's mean PSD; groups of another kind than the
+    first group's are named in a note and left out of the figures."""
     if not groups:
-        return [], notes
-    runs: list[tuple[str, Mapping[str, np.ndarray]]] = []
-    spectra: list[tuple[str, np.ndarray, np.ndarray]] = []
-    axis_notes: tuple[list[str], list[str]] = ([], [])
-    for g in groups:
-        rep = min(g.runs, key=_seed_order)
-        runs.append((f"{g.label} (seed {rep.metrics.get('seed')})", _trajectory(rep)))
-        params = run_params(g.runs[0].metrics)
-        psds, f_ref = [], None
-        for r in g.runs:
-            try:
-                psd = psd_for_plot(_trajectory(r), run_params(r.metrics))
-            except ValueError as exc:
-                notes.append(f"PSD of {r.path} not drawn: {exc}")
-                continue
-            if f_ref is None:
-                f_ref = psd.f_hz
-            if psd.f_hz.shape != f_ref.shape or not np.allclose(psd.f_hz, f_ref):
-                notes.append(f"PSD of {r.path} not averaged into {g.label}: different "
-                             f"frequency grid (nperseg {psd.nperseg})")
-                continue
-            if psd.nperseg != params.nperseg:
-                notes.append(f"PSD of {r.path} uses nperseg={psd.nperseg} (run shorter than "
-                             f"{params.nperseg})")
-            psds.append(psd.psd)
-        if not psds or f_ref is None:             # (f_ref is set with the first PSD)
+        return [], []
+    kinds = [str(g.runs[0].metrics.get("plant_kind", DEFAULT_PLANT_KIND)) for g in groups]
+    kind = PLANTS.get(kinds[0])
+    draw = getattr(kind, "comparison_figures", None)
+    notes = [f"{g.label}: a {k} plant's runs, not drawn beside the {kinds[0]} plant's"
+             for g, k in zip(groups, kinds) if k != kinds[0]]
+    if draw is None:
+        return [], notes + [f"the {kinds[0]} plant has no comparison figures"]
+    drawn = []
+    for g, k in zip(groups, kinds):
+        if k != kinds[0]:
             continue
-        stack = np.stack(psds)                       # (runs, F, 2); NaN: a constant axis
-        with_spectrum = np.isfinite(stack).all(axis=1)  # (runs, 2)
-        mean = np.full(stack.shape[1:], np.nan)
-        for k in range(2):
-            if with_spectrum[:, k].any():
-                mean[:, k] = stack[with_spectrum[:, k], :, k].mean(axis=0)
-            flat = int((~with_spectrum[:, k]).sum())
-            if flat:
-                axis_notes[k].append(
-                    f"{g.label}: {'xy'[k]} error constant (ball at rest, no spectrum) in "
-                    f"{flat} of {len(psds)} run(s)" + ("; mean of the others" if flat <
-                                                         len(psds) else ""))
-        spectra.append((f"{g.label} (mean of {len(psds)})", f_ref, mean))
-    params = run_params(groups[0].runs[0].metrics)
-    return write_overlay_figures(out, runs, spectra, params, axis_notes=axis_notes), notes
+        rep = min(g.runs, key=_seed_order)
+        drawn.append(ComparedGroup(
+            label=g.label, representative=(f"{g.label} (seed {rep.metrics.get('seed')})",
+                                           _trajectory(rep)),
+            runs=[(r.path, _trajectory(r), r.metrics) for r in g.runs]))
+    figures, more = draw(out, drawn)
+    return figures, notes + more
 
 
 def _param_notes(records: Sequence[RunRecord]) -> list[str]:
@@ -489,45 +420,3 @@ def compare(paths: Sequence[Path], out: Path, group_by: Sequence[str] = (),
                                                      confidence, command, notes, curve_lines,
                                                      first_ok))
     return groups, records + curve_runs
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The command-line interface of ``snnctl-compare``."""
-    ap = argparse.ArgumentParser(
-        prog="snnctl-compare",
-        description="Compare run folders: mean ± CI table, verdicts and figures per group.")
-    ap.add_argument("paths", nargs="+", type=Path, metavar="RUN_OR_SWEEP_DIR",
-                    help="run folders (with metrics.json) or folders searched recursively")
-    ap.add_argument("--out", required=True, type=Path, metavar="DIR",
-                    help="output folder (summary.md, summary.csv, runs.csv, figures)")
-    ap.add_argument("--group-by", nargs="+", action="extend", default=[], metavar="KEY",
-                    help="extra grouping keys: a metrics.json key or a Hydra override key "
-                         "(always grouped by controller first)")
-    ap.add_argument("--confidence", type=float, default=CONFIDENCE,
-                    help=f"confidence level of the intervals (default {CONFIDENCE})")
-    return ap
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``snnctl-compare``; returns 0 if at least one run was averaged, else 1."""
-    args = build_parser().parse_args(argv)
-    command = "snnctl-compare " + " ".join(sys.argv[1:] if argv is None else list(argv))
-    try:
-        groups, records = compare(args.paths, args.out, args.group_by, args.confidence,
-                                  command)
-    except ValueError as exc:
-        print(f"snnctl-compare: error: {exc}", file=sys.stderr)
-        return 1
-    n_ok = sum(r.status == STATUS_OK for r in records)
-    print(f"{len(records)} run(s) found, {n_ok} averaged in {len(groups)} group(s); "
-          f"report: {Path(args.out) / 'summary.md'}")
-    bad = [r for r in records if r.status != STATUS_OK]
-    for r in bad[:MAX_LISTED]:
-        print(f"  not averaged: {r.path}: {r.status}: {r.reason}")
-    if len(bad) > MAX_LISTED:
-        print(f"  ... and {len(bad) - MAX_LISTED} more (summary.md lists them)")
-    return 0 if n_ok else 1
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -29,19 +29,27 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from snnctl.common.io import atomic_write_json
-
-if TYPE_CHECKING:  # the runner imports this package: no import at run time
-    from snnctl.spec import RunSpec
+from snnctl.controllers.base import CONTROLLERS
+from snnctl.experiments.records import (
+    LEARNING_CURVE_FILE,
+    STATUS_FAILED,
+    STATUS_OK,
+    RunRecord,
+    load_run,
+    read_hydra_yaml,
+)
+from snnctl.experiments.stats import mean_ci, metric_names, stat_columns
+from snnctl.experiments.training import TrainingInterrupted, train
+from snnctl.runs import session
+from snnctl.spec import RunSpec, TrainingSpec
 
 log = logging.getLogger("snnctl")
 
-LEARNING_CURVE_FILE = "learning_curve.json"
-"""A learning-curve job's record in its folder (its presence makes a folder a curve job)."""
 EVALS_DIR = "evals"
 """Sub-folder of a job holding its evaluation runs."""
 CURVE_FIGURE = "learning_curves.png"
@@ -133,11 +141,7 @@ def run_learning_curve(spec: RunSpec, curve: LearningCurveSpec, job_dir: Path,
     :data:`LEARNING_CURVE_FILE`), or the exit status of a signal that stopped it. Raises
     ``ValueError`` before anything is written for a controller that does not learn.
     """
-    from snnctl.experiments.training import NO_TRAINING_CONTROLLERS, TrainingInterrupted, train
-    from snnctl.runs import session as runner
-    from snnctl.spec import TrainingSpec
-
-    if spec.controller in NO_TRAINING_CONTROLLERS:
+    if not CONTROLLERS.get(spec.controller).learns:
         raise ValueError(f"controller={spec.controller!r} does not learn: a learning curve is "
                          f"of a learning controller (bdm_snn, ppo)")
     job_dir = Path(job_dir)
@@ -179,9 +183,9 @@ def run_learning_curve(spec: RunSpec, curve: LearningCurveSpec, job_dir: Path,
             where = eval_dir(job_dir, snap.budget, seed)
             key = where.name
             try:
-                runner.run(espec, where)
+                session.run(espec, where)
                 record["evals"][key] = "ok"
-            except runner.RunInterrupted as exc:
+            except session.RunInterrupted as exc:
                 record["evals"][key] = f"interrupted: {exc}"
                 record["status"] = "interrupted"
                 atomic_write_json(path, record)
@@ -216,37 +220,9 @@ class CurveJob:
     """(budget, eval seed) -> the evaluation's :class:`~.runs.RunRecord`."""
 
 
-def is_curve_job(folder: Path) -> bool:
-    """A folder holding :data:`LEARNING_CURVE_FILE`, or a Hydra job of a learning-curve
-    sweep that stopped before writing it."""
-    folder = Path(folder)
-    if (folder / LEARNING_CURVE_FILE).is_file():
-        return True
-    cfg = read_hydra_yaml(folder, "config.yaml")
-    return isinstance(cfg, dict) and isinstance(cfg.get("learning_curve"), dict)
-
-
-def read_hydra_yaml(folder: Path, name: str) -> Any:
-    """A Hydra record of a job folder (``.hydra/<name>``), read as plain YAML data (no tags,
-    nothing run); None when absent or unreadable."""
-    import yaml
-
-    from snnctl.runs.files import HYDRA_DIR
-
-    path = Path(folder) / HYDRA_DIR / name
-    if not path.is_file():
-        return None
-    try:
-        return yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError):
-        return None
-
-
 def load_job(folder: Path) -> CurveJob:
     """Read a job folder and its evaluation runs (never raises on bad files: the job's
     status and the evaluations' records say what is wrong)."""
-    from snnctl.experiments.records import STATUS_FAILED, RunRecord, load_run
-
     folder = Path(folder)
     try:
         rec = json.loads((folder / LEARNING_CURVE_FILE).read_text(encoding="utf-8"))
@@ -334,9 +310,6 @@ def curve_points(jobs: Sequence[CurveJob], names: Sequence[str], confidence: flo
     """The points of every (method, plate, budget) of ``jobs``: per training seed the mean
     over its ok evaluation runs, then mean and CI over training seeds, of each of
     ``names`` (metrics, or :data:`SIGMA`)."""
-    from snnctl.experiments.compare import mean_ci
-    from snnctl.experiments.records import STATUS_OK
-
     by_curve: dict[tuple[str, str], list[CurveJob]] = {}
     for job in jobs:
         by_curve.setdefault((job.controller, job.plant), []).append(job)
@@ -390,8 +363,6 @@ class CurveSummary:
 def curve_summaries(jobs: Sequence[CurveJob], points: Sequence[CurvePoint],
                     confidence: float) -> list[CurveSummary]:
     """One :class:`CurveSummary` per (method, plate) of ``jobs``."""
-    from snnctl.experiments.compare import mean_ci
-
     out = []
     order = {p: i for i, p in enumerate(plate_order({j.plant for j in jobs}))}
     keys = sorted({(j.controller, j.plant) for j in jobs}, key=lambda k: (order[k[1]], k[0]))
@@ -435,9 +406,6 @@ def curve_summaries(jobs: Sequence[CurveJob], points: Sequence[CurvePoint],
 # report pieces
 def point_names(jobs: Sequence[CurveJob]) -> list[str]:
     """Metrics of the points: every metric of the ok evaluation runs, and :data:`SIGMA`."""
-    from snnctl.experiments.compare import metric_names
-    from snnctl.experiments.records import STATUS_OK
-
     runs = [r for j in jobs for r in j.evals.values() if r.status == STATUS_OK]
     names = metric_names(runs)
     return names + [SIGMA] if SIGMA not in names else names
@@ -529,8 +497,6 @@ def missing_lines(jobs: Sequence[CurveJob]) -> list[str]:
     """The report's list of what is missing: each job that did not finish (with how many
     of its evaluations that leaves out) and each evaluation of a trained snapshot that is
     not averaged (with why)."""
-    from snnctl.experiments.records import STATUS_OK
-
     lines = []
     for j in jobs:
         bad = [(k, r) for k, r in sorted(j.evals.items()) if r.status != STATUS_OK]
@@ -550,8 +516,6 @@ def csv_rows(points: Sequence[CurvePoint], names: Sequence[str]
     """The rows of ``summary.csv`` of the points (see :mod:`.compare`): ``experiment``,
     ``controller``, ``plant``, ``budget``, ``n_runs``, ``n_train_seeds``, and per metric the
     mean, ``_ci95`` and ``_n`` over training seeds."""
-    from snnctl.experiments.compare import stat_columns
-
     return [{"experiment": "learning_curve", "controller": p.controller, "plant": p.plant,
              "budget": p.budget, "n_runs": p.n_runs, "n_train_seeds": len(p.per_seed),
              **stat_columns(p.stats, names)} for p in points]
@@ -573,7 +537,8 @@ def curve_report(jobs: Sequence[CurveJob], out: Path, confidence: float
                  ) -> tuple[list[CurvePoint], list[str], list[CurveSummary], Path | None]:
     """Points, their metric names, the summaries and the figure (written into ``out``;
     None without any point with a value) of ``jobs``."""
-    from snnctl.experiments.plots import figure_curves, save_figure
+    from snnctl.common.figures import save_figure  # matplotlib: loaded only to draw
+    from snnctl.experiments.curve_figures import figure_curves  # matplotlib, as above
 
     names = point_names(jobs)
     points = curve_points(jobs, names, confidence)
@@ -581,5 +546,7 @@ def curve_report(jobs: Sequence[CurveJob], out: Path, confidence: float
     figure = None
     if any(p.stats[TIME_IN_TARGET].mean is not None for p in points):
         frac = jobs[0].target_frac if jobs else LearningCurveSpec.target_frac
-        figure = save_figure(figure_curves(points, frac), Path(out) / CURVE_FIGURE)
+        plants = plate_order({p.plant for p in points})
+        figure = save_figure(figure_curves(points, frac, plants, ROW_LABELS, TIME_IN_TARGET),
+                             Path(out) / CURVE_FIGURE)
     return points, names, summaries, figure

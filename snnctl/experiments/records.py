@@ -14,8 +14,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
-from snnctl.runs.files import (
+from snnctl.runfiles import (
     HYDRA_DIR,
     METRICS_FILE,
     TRAJECTORY_FILE,
@@ -31,6 +32,8 @@ OVERRIDES_FILE = "overrides.yaml"
 """Hydra's list of command-line overrides inside ``.hydra/``."""
 SKIP_DIRS = (HYDRA_DIR, "plots", "tb")
 """Sub-folders never searched for runs."""
+LEARNING_CURVE_FILE = "learning_curve.json"
+"""A learning-curve job's record in its folder (its presence makes a folder a curve job)."""
 STATUS_OK, STATUS_INCOMPLETE, STATUS_FAILED = "ok", "incomplete", "failed"
 """Run statuses: averaged; interrupted (``completed: false``); unreadable or missing files."""
 
@@ -59,8 +62,6 @@ def discover(paths: Sequence[Path]) -> tuple[list[Path], list[Path]]:
 
     Raises ``ValueError`` for a path that does not exist or is not a folder.
     """
-    from snnctl.experiments.curves import is_curve_job
-
     runs: dict[Path, None] = {}
     jobs: dict[Path, None] = {}
     for p in paths:
@@ -162,8 +163,6 @@ def lookup(rec: RunRecord, key: str) -> str:
     if len(matches) == 1:
         return rec.overrides[matches[0]]
     if key == BASE_GROUP_KEY:
-        from snnctl.experiments.curves import read_hydra_yaml
-
         cfg = read_hydra_yaml(rec.path, "config.yaml")
         ctrl = cfg.get("controller") if isinstance(cfg, dict) else None
         if isinstance(ctrl, dict) and isinstance(ctrl.get("name"), str):
@@ -182,3 +181,25 @@ def group_label(keys: Sequence[str], values: Sequence[str]) -> str:
         else:
             rest.append(f"{k}={v}")
     return ", ".join([head] + rest)
+
+
+def is_curve_job(folder: Path) -> bool:
+    """A folder holding :data:`LEARNING_CURVE_FILE`, or a Hydra job of a learning-curve
+    sweep that stopped before writing it."""
+    folder = Path(folder)
+    if (folder / LEARNING_CURVE_FILE).is_file():
+        return True
+    cfg = read_hydra_yaml(folder, "config.yaml")
+    return isinstance(cfg, dict) and isinstance(cfg.get("learning_curve"), dict)
+
+
+def read_hydra_yaml(folder: Path, name: str) -> Any:
+    """A Hydra record of a job folder (``.hydra/<name>``), read as plain YAML data (no tags,
+    nothing run); None when absent or unreadable."""
+    path = Path(folder) / HYDRA_DIR / name
+    if not path.is_file():
+        return None
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return None

@@ -22,28 +22,25 @@ Method (:func:`run_calibration`):
    distances, search history and the three histograms (simulation, before, after) are
    written to the run folder (``sim2real.json``, ``pm_rates_hist.png``).
 
-What the controller must offer (any :class:`~snnctl.controllers.base.Controller`):
+What the controller must offer (a registered controller kind, :data:`snnctl.controllers.
+CONTROLLERS`, whose ``set_learning`` switches its learning):
 
 * its networks as ``torch.nn.Module`` (the controller itself, or attributes of it) built from
   :class:`snnctl.snn.projections.Projection` / ``PlasticProjection`` (their ``sign`` says
-  excitatory or inhibitory) - or a method ``set_weight_scales(excitatory, inhibitory)``;
-* the PM population as a :class:`snnctl.snn.lif.LIF` module whose name ends in ``pm``
-  (case-insensitive; its forward hook sees every step's spikes, shape ``(..., n_actions)``)
-  - or a method ``pm_rates() -> ndarray (..., n_actions)`` giving the last decision's rates;
-* a learning switch: ``set_learning(bool)``, a bool attribute ``learn``, or a frozen
-  ``config`` with a ``learn`` field (replaced).
+  excitatory or inhibitory);
+* a method ``pm_rates() -> ndarray (..., n_actions)`` giving the last decision's PM firing
+  rates (spikes per network step).
+
+Every run of the calibration is the closed loop (:mod:`snnctl.loop`) with learning off, and
+the control after it the closed loop with learning on.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import io
-import json
 import math
-import subprocess
-import sys
-from collections.abc import Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,6 +51,11 @@ from scipy.stats import wasserstein_distance
 from torch import nn
 
 from snnctl.common.io import atomic_write_bytes, atomic_write_json
+from snnctl.controllers.base import CONTROLLERS
+from snnctl.loop.core import Callback, ClosedLoop, LoopOptions, LoopState, Recorder
+from snnctl.plants.plate import PlatePlant
+from snnctl.snn.projections import PlasticProjection, Projection
+from snnctl.spec import RunSpec
 
 RESULT_FILE = "sim2real.json"
 HIST_FILE = "pm_rates_hist.png"
@@ -132,17 +134,13 @@ class WeightScaler:
     """
 
     def __init__(self, controller: Any):
-        from snnctl.snn.projections import PlasticProjection, Projection
-
         self.controller = controller
-        self._custom = getattr(controller, "set_weight_scales", None)
         self.projections = [m for _, m in _named_modules(controller)
                             if isinstance(m, (Projection, PlasticProjection))]
-        if self._custom is None and not self.projections:
+        if not self.projections:
             raise ValueError(
                 f"{type(controller).__name__} exposes no snnctl.snn.projections Projection / "
-                "PlasticProjection modules and no set_weight_scales(excitatory, inhibitory): "
-                "its weights cannot be scaled")
+                "PlasticProjection modules: its weights cannot be scaled")
         self._base = [m.weight.detach().clone() for m in self.projections]
         # (w_min, w_max, w_init) of a plastic projection, None for a fixed one.
         self._bounds: list[tuple[float, float, float] | None] = [
@@ -162,11 +160,6 @@ class WeightScaler:
             if not math.isfinite(v) or v <= 0:
                 raise ValueError(f"{name}={v!r} must be a finite factor > 0")
         self.factors = (float(excitatory), float(inhibitory))
-        if self._custom is not None:
-            self._custom(float(excitatory), float(inhibitory))
-            return
-        from snnctl.snn.projections import PlasticProjection
-
         with torch.no_grad():
             for m, base, bounds in zip(self.projections, self._base, self._bounds):
                 k = excitatory if m.sign > 0 else inhibitory
@@ -181,72 +174,31 @@ class WeightScaler:
 
 
 class PMRecorder:
-    """Firing rates of the PM neurons during the last decision (spikes per network step)."""
+    """Firing rates of the PM neurons during the last decision (spikes per network step),
+    from the controller's ``pm_rates()``."""
 
     def __init__(self, controller: Any):
-        from snnctl.snn.lif import LIF
-
-        self.controller = controller
-        self._custom = getattr(controller, "pm_rates", None)
-        self._handles = []
-        self._sum: torch.Tensor | None = None
-        self._steps = 0
-        if self._custom is not None:
-            return
-        pms = [m for name, m in _named_modules(controller)
-               if isinstance(m, LIF) and name.lower().rsplit(".", 1)[-1].endswith("pm")]
-        if not pms:
-            raise ValueError(
-                f"{type(controller).__name__} has no snnctl.snn.lif.LIF module named '*pm' "
-                "and no pm_rates() method: its PM firing rates cannot be recorded")
-        for m in pms:
-            self._handles.append(m.register_forward_hook(self._hook))
-
-    def _hook(self, module, inputs, output) -> None:
-        spikes = output.detach().to(torch.float64)
-        if self._sum is None or self._sum.shape != spikes.shape:
-            self._sum = torch.zeros_like(spikes)
-            self._steps = 0
-        self._sum += spikes
-        self._steps += 1
+        rates = getattr(controller, "pm_rates", None)
+        if not callable(rates):
+            raise ValueError(f"{type(controller).__name__} has no pm_rates() method: its PM "
+                             f"firing rates cannot be recorded")
+        self.rates = rates
 
     def take(self) -> np.ndarray:
-        """Rates ``(networks, n_actions)`` since the last call."""
-        if self._custom is not None:
-            rates = np.asarray(self._custom(), dtype=np.float64)
-        elif self._sum is None or self._steps == 0:
-            raise RuntimeError("no PM activity was recorded during the last decision")
-        else:
-            rates = (self._sum / self._steps).numpy()
-            self._sum, self._steps = None, 0
+        """Rates ``(networks, n_actions)`` of the last decision."""
+        rates = np.asarray(self.rates(), dtype=np.float64)
         return rates.reshape(-1, rates.shape[-1])
 
-    def close(self) -> None:
-        for h in self._handles:
-            h.remove()
-        self._handles = []
 
+class _TakeRates(Callback):
+    """After each step of the loop, the last decision's PM rates."""
 
-def get_learning(controller: Any) -> bool | None:
-    """The controller's learning switch when it can be read (see :func:`set_learning`)."""
-    learn = getattr(controller, "learn", None)
-    if isinstance(learn, bool):
-        return learn
-    learn = getattr(getattr(controller, "config", None), "learn", None)
-    return learn if isinstance(learn, bool) else None
+    def __init__(self, recorder: PMRecorder):
+        self.recorder = recorder
+        self.rates: list[np.ndarray] = []
 
-
-def set_learning(controller: Any, flag: bool) -> None:
-    """Switch a controller's online learning on or off (see the module docstring)."""
-    if hasattr(controller, "set_learning"):
-        controller.set_learning(bool(flag))
-    elif isinstance(getattr(controller, "learn", None), bool):
-        controller.learn = bool(flag)
-    elif hasattr(getattr(controller, "config", None), "learn"):
-        controller.config = dataclasses.replace(controller.config, learn=bool(flag))
-    else:
-        raise ValueError(f"{type(controller).__name__} has no set_learning(), no bool 'learn' "
-                         "and no config.learn: learning cannot be switched")
+    def on_step(self, loop: ClosedLoop, row: Mapping[str, Any]) -> None:
+        self.rates.append(self.recorder.take())
 
 
 # --- running ----------------------------------------------------------------------------------
@@ -267,41 +219,32 @@ class RunRecord:
 
 def run_controller(controller: Any, env: Any, decisions: int, recorder: PMRecorder | None,
                    learn: bool, seed: int | None = None) -> RunRecord:
-    """Run ``decisions`` env steps closed loop; records PM rates when ``recorder`` is given.
+    """Run ``decisions`` env steps of the closed loop (:class:`~snnctl.loop.ClosedLoop`);
+    records PM rates when ``recorder`` is given.
 
-    ``learn``: the controller learns (``observe`` is called) or not. ``seed`` seeds the first
-    env reset; episodes that end are reset without a seed. The controller is reset for one
-    plate, keeping its weights.
+    ``learn``: the controller learns or not (its kind's ``set_learning``). ``seed`` seeds the
+    first env reset; episodes that end are reset without a seed. The controller is reset for
+    one plate, keeping its weights and its random streams.
     """
-    from snnctl.controllers.base import as_batch
-
-    set_learning(controller, learn)
-    rates, in_target, rewards, error = [], [], [], []
-    params = getattr(getattr(env, "unwrapped", env), "params", None)
-    target = np.asarray(params.target_m if params is not None else (0.0, 0.0))
-    episodes = 1
-    obs, info = env.reset(seed=seed)
+    kind = CONTROLLERS.get(controller.name)
+    unwrapped = getattr(env, "unwrapped", env)
+    plant = PlatePlant(RunSpec(plant=unwrapped.params, task=unwrapped.decision,
+                               controller=controller.name, steps=decisions))
+    obs, _ = env.reset(seed=seed)
     controller.reset(batch=1)  # no seed: a new seed may give fresh networks (weights lost)
-    for _ in range(decisions):
-        action = controller.predict(as_batch(obs))
-        if recorder is not None:
-            rates.append(recorder.take())
-        obs, reward, term, trunc, info = env.step(np.asarray(action)[0])
-        if learn:
-            controller.observe(np.asarray(info["axis_reward"], dtype=np.float64)[None], info,
-                               np.array([term]))
-        in_target.append(bool(info["in_target"]))
-        error.append(float(np.hypot(*(np.asarray(info["pos_m"]) - target))))
-        rewards.append(float(reward))
-        if term or trunc:
-            obs, info = env.reset()
-            controller.reset(batch=1)
-            episodes += 1
-    n_actions = rates[0].shape[-1] if rates else 0
-    return RunRecord(rates=np.concatenate(rates) if rates else np.zeros((0, n_actions)),
-                     in_target=np.asarray(in_target), error_m=np.asarray(error),
-                     reward=np.asarray(rewards),
-                     episodes=episodes)
+    rows, rates = Recorder(), _TakeRates(recorder) if recorder is not None else None
+    callbacks: list[Callback] = [rows] + ([rates] if rates is not None else [])
+    loop = ClosedLoop(env, controller, kind, plant, LoopOptions(steps=decisions, learn=learn),
+                      LoopState(obs=np.asarray(obs)), callbacks)
+    loop.run()
+    traj = rows.arrays()
+    error = np.hypot(traj["true_x_m"] - traj["target_x_m"], traj["true_y_m"] - traj["target_y_m"])
+    taken = rates.rates if rates is not None else []
+    n_actions = taken[0].shape[-1] if taken else 0
+    return RunRecord(rates=np.concatenate(taken) if taken else np.zeros((0, n_actions)),
+                     in_target=np.asarray(traj["in_target"], dtype=bool), error_m=error,
+                     reward=traj["env_reward_x"] + traj["env_reward_y"],
+                     episodes=loop.state.episode + 1)
 
 
 def rate_distance(reference: np.ndarray, target: np.ndarray) -> float:
@@ -434,18 +377,16 @@ def run_calibration(controller: Any, sim_env: Any, target_env: Any, run_dir: str
     recorder = PMRecorder(controller)
     # Everything but the two factors is restored afterwards (visit counts, rule traces, RNG
     # positions, the learning switch), so the calibration leaves only the factors behind.
-    snapshot = controller.state_dict() if hasattr(controller, "state_dict") else None
-    learning = get_learning(controller)
+    snapshot = controller.state_dict()
+    kind = CONTROLLERS.get(controller.name)
+    learning = kind.is_learning(controller)
     try:
         ref = run_controller(controller, sim_env, config.reference_decisions, recorder,
                              learn=False, seed=config.seed)
         result = fit_scales(controller, ref.rates, target_env, config, scaler, recorder)
     finally:
-        recorder.close()
-        if learning is not None:
-            set_learning(controller, learning)
-        if snapshot is not None:
-            controller.load_state_dict(snapshot)
+        kind.set_learning(controller, learning)
+        controller.load_state_dict(snapshot)
     scaler.apply(result.excitatory, result.inhibitory)
     out = Path(run_dir)
     atomic_write_json(out / RESULT_FILE, {
@@ -472,94 +413,3 @@ def control_summary(rec: RunRecord, control_period_s: float) -> dict[str, Any]:
             "first_in_target_s": (float((hits[0] + 1) * control_period_s) if hits.size
                                   else None),
             "reward_mean": float(rec.reward.mean()), "episodes": rec.episodes}
-
-
-# --- command line -----------------------------------------------------------------------------
-def _load_snn(path: str):
-    """The trained controller of ``path``: a run folder / ``checkpoint.pt`` of an ``snnctl``
-    run (``controller=bdm_snn``), or a file written by ``BDMSNNController.save``.
-
-    Either is read without running code from the file (``torch.load(weights_only=True)``
-    after the checks of :func:`snnctl.common.io.safe_torch_load`); any problem is a
-    :class:`~snnctl.common.io.CheckpointError` naming the file.
-    """
-    from snnctl.common.io import CheckpointError
-    from snnctl.controllers.bdm_snn import BDMSNNController
-    from snnctl.runs.checkpoint import checkpoint_data, checkpoint_path, is_checkpoint_data
-    from snnctl.runs.session import load_trained
-
-    p = checkpoint_path(path)
-    data = None if Path(path).is_dir() else checkpoint_data(p)
-    if data is None or is_checkpoint_data(data):
-        return load_trained(path, "bdm_snn")[0]
-    if not (isinstance(data, dict) and set(data) == {"plant", "state"}):
-        raise CheckpointError(p, "neither an snnctl run checkpoint nor a file written by "
-                                 "BDMSNNController.save")
-    try:
-        return BDMSNNController.load(p)
-    except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
-        raise CheckpointError(p, f"not a valid BDMSNNController.save file "
-                                 f"({type(exc).__name__}: {exc})") from None
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m snnctl.experiments.sim2real --checkpoint CKPT --run-dir DIR (--url PORT |
-    --emulate "FLAGS")``: calibrate, then control with R-STDP for ``--steps``."""
-    p = argparse.ArgumentParser(prog="python -m snnctl.experiments.sim2real")
-    p.add_argument("--checkpoint", required=True)
-    p.add_argument("--run-dir", required=True)
-    p.add_argument("--url", default=None, help="serial port of the target plate")
-    p.add_argument("--emulate", default=None,
-                   help='start the emulator with these flags, e.g. "--delay-steps 2 '
-                        '--friction-scale 2 --noise-scale 3"')
-    p.add_argument("--steps", type=int, default=1000, help="control steps after calibration")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-calibration", action="store_true",
-                   help="transfer the weights unchanged (the comparison without calibration)")
-    args = p.parse_args(argv)
-    if (args.url is None) == (args.emulate is None):
-        p.error("give exactly one of --url and --emulate")
-    torch.set_num_threads(1)
-    from snnctl.envs import BallOnPlateEnv
-    from snnctl.hardware.config import SerialConfig
-    from snnctl.hardware.serial_env import SerialPlateEnv
-
-    try:
-        controller = _load_snn(args.checkpoint)
-    except ValueError as exc:  # CheckpointError: one line, nothing started or written
-        print(f"snnctl: error: {exc}", file=sys.stderr)
-        return 2
-    plant = getattr(controller, "plant", None)
-    decision = getattr(controller, "decision", None)
-    emu = None
-    try:
-        url = args.url
-        if args.emulate is not None:
-            emu = subprocess.Popen([sys.executable, "-m", "snnctl.hardware.emulator", "--seed",
-                                    str(args.seed), *args.emulate.split()],
-                                   stdout=subprocess.PIPE, text=True)
-            if emu.stdout is None:
-                raise RuntimeError("the emulator's stdout is not a pipe")
-            url = emu.stdout.readline().strip()
-        sim_env = BallOnPlateEnv(params=plant, decision=decision)
-        with SerialPlateEnv(SerialConfig(url=url), params=plant, decision=decision) as env:
-            summary: dict[str, Any] = {"calibrated": not args.no_calibration,
-                                       "emulator_flags": args.emulate, "url": url}
-            if not args.no_calibration:
-                result = run_calibration(controller, sim_env, env, args.run_dir,
-                                         Sim2RealConfig(seed=args.seed))
-                summary.update(result.summary())
-            rec = control(controller, env, args.steps, seed=args.seed)
-            summary["control"] = control_summary(rec, env.params.control_period_s)
-            summary["link"] = env.link_stats()
-        atomic_write_json(Path(args.run_dir) / CONTROL_FILE, summary)
-        print(json.dumps(summary, indent=2))
-    finally:
-        if emu is not None:
-            emu.terminate()
-            emu.wait(timeout=10)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

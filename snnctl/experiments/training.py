@@ -34,32 +34,27 @@ the training its controller had (``train_env_steps``, ``train_wall_s``).
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import hashlib
-import json
 import logging
 import shutil
-from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from snnctl.common.io import atomic_write_json
+from snnctl.common.io import CheckpointError, atomic_write_json
+from snnctl.common.locks import cache_lock
+from snnctl.controllers.base import CONTROLLERS, ControllerKind
+from snnctl.runfiles import Snapshot, read_snapshot, snapshot_dir
+from snnctl.runs import session
+from snnctl.runs.checkpoint import CHECKPOINT_FILE, read_checkpoint
 from snnctl.spec import RunSpec, TrainingSpec
 
 log = logging.getLogger("snnctl")
 
-SNAPSHOTS_DIR = "snapshots"
-"""Sub-folder of a training (entry or run folder) holding one folder per snapshot."""
-SNAPSHOT_RECORD = "snapshot.json"
-"""A snapshot's record: controller, seed, budget, env steps trained, training wall time."""
 TRAINING_RECORD = "training.json"
 """A finished training's record in its entry folder (written last)."""
 TRAIN_DIR = "train"
 """Entry folder of a run's training phase inside the run's folder when there is no cache."""
-LOCK_SUFFIX = ".lock"
-"""A cache entry's lock file is its path plus this suffix."""
 KEY_VERSION = 1
 """Part of every cache key: raised when what a key stands for changes."""
 KEY_HEX_CHARS = 16
@@ -71,28 +66,6 @@ TRAIN_TB_SCALAR_EVERY = 100
 """Steps between TensorBoard scalars of a training run."""
 TRAIN_LOG_EVERY = 10_000
 """Steps between progress lines of a training run."""
-NO_TRAINING_CONTROLLERS = ("lqr", "pd", "region_policy")
-"""Controllers without anything to learn: their training is 0 env steps."""
-
-
-@dataclass(frozen=True)
-class Snapshot:
-    """One snapshot of a training (the contents of :data:`SNAPSHOT_RECORD`) and its folder."""
-
-    controller: str
-    seed: int
-    """The training seed."""
-    budget: int
-    """The env steps asked for."""
-    env_steps: int
-    """The env steps trained up to this snapshot, summed over all training plates."""
-    wall_s: float
-    """Training wall time up to this snapshot, s."""
-    path: Path
-    """The snapshot's folder (``checkpoint=`` it)."""
-
-    def record(self) -> dict[str, Any]:
-        return {k: v for k, v in dataclasses.asdict(self).items() if k != "path"}
 
 
 @dataclass(frozen=True)
@@ -131,37 +104,6 @@ class TrainingInterrupted(RuntimeError):
 
 # ----------------------------------------------------------------------------------------
 # records
-def snapshot_dir(root: Path, budget: int) -> Path:
-    """The folder of the snapshot at ``budget`` of the training in ``root``."""
-    return Path(root) / SNAPSHOTS_DIR / str(int(budget))
-
-
-def write_snapshot_record(folder: Path, *, controller: str, seed: int, budget: int,
-                          env_steps: int, wall_s: float) -> Path:
-    """Write ``folder/snapshot.json`` atomically."""
-    return atomic_write_json(Path(folder) / SNAPSHOT_RECORD, {
-        "controller": controller, "seed": int(seed), "budget": int(budget),
-        "env_steps": int(env_steps), "wall_s": float(wall_s)})
-
-
-def read_snapshot(folder: Path) -> Snapshot | None:
-    """The snapshot in ``folder`` (None: no readable, well-formed record)."""
-    path = Path(folder) / SNAPSHOT_RECORD
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        return Snapshot(controller=str(data["controller"]), seed=_int(data["seed"]),
-                        budget=_int(data["budget"]), env_steps=_int(data["env_steps"]),
-                        wall_s=float(data["wall_s"]), path=Path(folder))
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-
-
-def _int(v: Any) -> int:
-    if not isinstance(v, int) or isinstance(v, bool):
-        raise TypeError(f"{v!r} is not an integer")
-    return v
-
-
 def read_training(entry: Path, budgets: Sequence[int]) -> Training | None:
     """The finished training in ``entry`` with a snapshot at every one of ``budgets`` (None:
     not finished, or a snapshot is missing)."""
@@ -206,31 +148,6 @@ def entry_key(material: str) -> str:
     return hashlib.sha256(material.encode()).hexdigest()[:KEY_HEX_CHARS]
 
 
-@contextmanager
-def cache_lock(path: Path | None) -> Iterator[None]:
-    """Hold the lock of cache entry ``path`` (a file or folder; None: no cache, no lock).
-
-    An exclusive ``flock`` on ``<path>.lock``: parallel jobs of a sweep (joblib, submitit on
-    one machine) that need the same entry train it once. On a cluster the cache folder must
-    be on a file system whose ``flock`` reaches every node (or jobs may train twice).
-    """
-    if path is None:
-        yield
-        return
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_name(path.name + LOCK_SUFFIX), "a+") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            log.info("waiting for another job that trains %s", path)
-            fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(f, fcntl.LOCK_UN)
-
-
 def _budgets(budgets: Sequence[int]) -> tuple[int, ...]:
     b = tuple(budgets)
     if not b or any(not isinstance(v, int) or isinstance(v, bool) or v < 1 for v in b) \
@@ -250,13 +167,16 @@ def train(spec: RunSpec, budgets: Sequence[int], *, seed: int, episode_steps: in
     and whatever the training raised when it failed (nothing is recorded as trained).
     """
     budgets = _budgets(budgets)
-    if spec.controller in NO_TRAINING_CONTROLLERS:
+    kind = CONTROLLERS.get(spec.controller)
+    if not kind.learns:
+        learners = [n for n in CONTROLLERS if CONTROLLERS.get(n).learns]
         raise ValueError(f"controller={spec.controller!r} does not learn; only learning "
-                         f"controllers (bdm_snn, ppo) are trained")
-    if spec.controller == "ppo":
-        return _train_ppo(spec, budgets, seed=seed, cache_dir=cache_dir, work_dir=work_dir)
-    return _train_in_runner(spec, budgets, seed=seed, episode_steps=episode_steps,
-                            cache_dir=cache_dir, work_dir=work_dir)
+                         f"controllers ({', '.join(learners)}) are trained")
+    if kind.own_trainer:
+        return _train_own(spec, kind, budgets, seed=seed, cache_dir=cache_dir,
+                          work_dir=work_dir)
+    return _train_in_loop(spec, kind, budgets, seed=seed, episode_steps=episode_steps,
+                          cache_dir=cache_dir, work_dir=work_dir)
 
 
 def _entry(cache_dir: str | None, prefix: str, material: str, work_dir: Path
@@ -274,16 +194,15 @@ def _clear(entry: Path) -> None:
         shutil.rmtree(entry)
 
 
-def _training_spec(spec: RunSpec, budgets: tuple[int, ...], seed: int, episode_steps: int
-                   ) -> RunSpec:
-    config = spec.controller_config
-    if config is not None and hasattr(config, "learn"):
-        config = dataclasses.replace(config, learn=True)
+def _training_spec(spec: RunSpec, kind: ControllerKind, budgets: tuple[int, ...], seed: int,
+                   episode_steps: int) -> RunSpec:
+    config = kind.learning_config(spec.controller_config, True)
     steps = budgets[-1]
     try:
         return RunSpec(
-            mode="sim", seed=seed, steps=steps, episode_steps=episode_steps, plant=spec.plant,
-            task=spec.task, controller=spec.controller, controller_config=config,
+            mode="sim", seed=seed, steps=steps, episode_steps=episode_steps,
+            plant_kind=spec.plant_kind, plant=spec.plant, task=spec.task,
+            controller=spec.controller, controller_config=config,
             metrics=spec.metrics, checkpoint_every=TRAIN_CHECKPOINT_EVERY, tb_every=0,
             tb_scalar_every=TRAIN_TB_SCALAR_EVERY, log_every=TRAIN_LOG_EVERY,
             progress=spec.progress, plots=False, snapshot_steps=budgets,
@@ -293,13 +212,12 @@ def _training_spec(spec: RunSpec, budgets: tuple[int, ...], seed: int, episode_s
         raise ValueError(f"training of {steps} steps: {exc}") from None
 
 
-def _train_in_runner(spec: RunSpec, budgets: tuple[int, ...], *, seed: int,
-                     episode_steps: int, cache_dir: str | None, work_dir: Path) -> Training:
-    from snnctl.common.io import CheckpointError
-    from snnctl.runs import session as runner
-    from snnctl.runs.checkpoint import CHECKPOINT_FILE, read_checkpoint
-
-    tspec = _training_spec(spec, budgets, seed, episode_steps)
+def _train_in_loop(spec: RunSpec, kind: ControllerKind, budgets: tuple[int, ...], *,
+                   seed: int, episode_steps: int, cache_dir: str | None, work_dir: Path
+                   ) -> Training:
+    """A learner of the closed loop: a run of ``budgets[-1]`` steps (``episode_steps``-step
+    episodes, learning on) with a snapshot at each budget."""
+    tspec = _training_spec(spec, kind, budgets, seed, episode_steps)
     material = repr((KEY_VERSION, tspec.controller, tspec.plant, tspec.task,
                      tspec.controller_config, episode_steps, seed, budgets))
     entry, lock = _entry(cache_dir, tspec.controller, material, work_dir)
@@ -320,13 +238,13 @@ def _train_in_runner(spec: RunSpec, budgets: tuple[int, ...], *, seed: int,
         try:
             if resumable:
                 log.info("training: resuming the interrupted training in %s", entry)
-                runner.resume(entry)
+                session.resume(entry)
             elif not (entry / CHECKPOINT_FILE).is_file() or not _completed(entry):
                 _clear(entry)
                 log.info("training %s for %d steps (seed %d) into %s", tspec.controller,
                          budgets[-1], seed, entry)
-                runner.run(tspec, entry)
-        except runner.RunInterrupted as exc:
+                session.run(tspec, entry)
+        except session.RunInterrupted as exc:
             raise TrainingInterrupted(entry, exc.step, exc.signum, exc.exit_code) from None
         return _finished(entry, budgets, material, "training")
 
@@ -343,33 +261,27 @@ def _finished(entry: Path, budgets: tuple[int, ...], material: str, what: str) -
 
 
 def _completed(entry: Path) -> bool:
-    from snnctl.runs.checkpoint import read_checkpoint
-
     try:
         return read_checkpoint(entry).completed
     except ValueError:
         return False
 
 
-def _train_ppo(spec: RunSpec, budgets: tuple[int, ...], *, seed: int,
+def _train_own(spec: RunSpec, kind: ControllerKind, budgets: tuple[int, ...], *, seed: int,
                cache_dir: str | None, work_dir: Path) -> Training:
-    from snnctl.baselines.ppo import PPOConfig, train_ppo
-
-    base = spec.ppo if spec.ppo is not None else PPOConfig()
-    config = base.replace(seed=seed, total_timesteps=budgets[-1])
-    material = repr((KEY_VERSION, "ppo", spec.plant, spec.task, config, budgets))
-    entry, lock = _entry(cache_dir, "ppo", material, work_dir)
+    """A learner with a trainer of its own (PPO: stable-baselines3's)."""
+    material = repr((KEY_VERSION, *kind.training_key(spec, seed, budgets)))
+    entry, lock = _entry(cache_dir, kind.name, material, work_dir)
     with cache_lock(lock):
         done = read_training(entry, budgets)
         if done is not None:
             log.info("training: reusing %s", entry)
             return done
         _clear(entry)
-        log.info("training PPO for %d env steps (seed %d) into %s", budgets[-1], seed, entry)
-        want_bar = spec.progress == "bar"
-        train_ppo(spec.plant, spec.task, config, entry, progress_bar=want_bar,
-                  snapshots=budgets)
-        return _finished(entry, budgets, material, "PPO training")
+        log.info("training %s for %d env steps (seed %d) into %s", kind.name, budgets[-1],
+                 seed, entry)
+        kind.train(spec, seed, budgets, entry)
+        return _finished(entry, budgets, material, f"{kind.name} training")
 
 
 # ----------------------------------------------------------------------------------------
@@ -386,27 +298,3 @@ def with_training(spec: RunSpec, run_dir: Path) -> RunSpec:
     done = train(spec, (phase.steps,), seed=phase.seed, episode_steps=phase.episode_steps,
                  cache_dir=phase.cache_dir, work_dir=run_dir)
     return dataclasses.replace(spec, checkpoint=str(done.final.path))
-
-
-def run_meta(spec: RunSpec, ctrl: Any) -> dict[str, Any]:
-    """``train_env_steps`` and ``train_wall_s`` of a run's controller: the training it had
-    before the run's first step (env steps summed over all training plates; s).
-
-    0 for a controller that starts from fresh weights or learns nothing; from a snapshot's
-    record when it starts from one (a training phase, a learning curve) or from a PPO model's
-    own record; ``None`` (not known) for a checkpoint without a record (e.g. a run folder).
-    """
-    training = getattr(ctrl, "training", None)
-    if isinstance(training, Mapping):
-        return {"train_env_steps": training.get("env_steps"),
-                "train_wall_s": training.get("wall_s")}
-    if not spec.checkpoint:
-        unknown = spec.controller == "ppo"  # a PPO model without snnctl's record
-        return {"train_env_steps": None if unknown else 0,
-                "train_wall_s": None if unknown else 0.0}
-    folder = Path(spec.checkpoint)
-    folder = folder if folder.is_dir() else folder.parent
-    snap = read_snapshot(folder)
-    if snap is not None:
-        return {"train_env_steps": snap.env_steps, "train_wall_s": snap.wall_s}
-    return {"train_env_steps": None, "train_wall_s": None}

@@ -38,9 +38,8 @@ fault (``fault``), plus ``watchdog``, ``respawn``, ``start`` and ``exit`` events
 
 from __future__ import annotations
 
-import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -394,13 +393,3 @@ class InProcessPort:
 
     def close(self) -> None:
         self.is_open = False
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``snnctl-emulator`` (:func:`snnctl.cli.emulator.main`)."""
-    from snnctl.cli.emulator import main as cli_main
-    return cli_main(argv)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -52,7 +52,7 @@ import numpy as np
 
 from snnctl import protocol as pr
 from snnctl.common.io import atomic_write_json
-from snnctl.envs.ball_on_plate import OBS_POS_BOUND_FACTOR, OBS_VEL_BOUND_M_S, _spaces, make_params
+from snnctl.envs.ball_on_plate import make_params
 from snnctl.hardware.config import SerialConfig
 from snnctl.hardware.link import (
     NO_SAMPLE,
@@ -64,6 +64,7 @@ from snnctl.hardware.link import (
     _open_port,
 )
 from snnctl.physics import decision as dp
+from snnctl.physics.batch import OBS_POS_BOUND_FACTOR, OBS_VEL_BOUND_M_S, spaces_of
 from snnctl.physics.observer import ObserverState, observer_init, observer_predict, observer_update
 from snnctl.physics.params import PlantParams
 
@@ -100,7 +101,7 @@ class SerialPlateEnv(gym.Env):
         self.config = config
         self.params, self.decision = make_params(kwargs, params, decision)
         self.calibration = config.calibration
-        self.observation_space, self.action_space = _spaces(self.params)
+        self.observation_space, self.action_space = spaces_of(self.params)
         self.target = np.asarray(self.params.target_m, dtype=np.float64)
         self.gap_wait_s = config.gap_wait_periods * self.params.control_period_s
         """Streaming: how long a step waits for its sample before predicting."""

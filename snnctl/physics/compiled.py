@@ -18,12 +18,11 @@ import time
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from snnctl.common.jit import UNAVAILABLE, warm_up
-from snnctl.physics import kernels as kn
 
 PARALLEL_MIN_PLATES = 256
 """Batches of at least this many plates may run the kernel split over numba's threads
@@ -111,17 +110,29 @@ def per_params(build: Callable[[Any], Any]) -> Callable[[Any], Any]:
     return cached
 
 
-GROUPS = {
-    "serial": ("the plate's kernels (physics, sensor, observer)",
-               ("plant_serial", "measure_batch", "observe_batch", "take_noise_batch",
-                "batch_serial")),
-    "threaded batch": ("the plate batch's threaded kernel", ("batch_parallel",)),
-    "threaded plant": ("the threaded plant step", ("plant_parallel",)),
-}
-"""Kernels compiled (or loaded) together on first use: (what the log calls them, names)."""
+class Group(NamedTuple):
+    """Kernels compiled (or loaded from numba's cache) together on their first use."""
+
+    what: str
+    """What the log calls them."""
+    kernels: tuple[Any, ...]
+    """Their dispatchers."""
+    warm: Callable[[], Any]
+    """Runs each of them once through its caller, with representative arguments."""
 
 
-def kernels_ready(group: str = "serial") -> bool:
+GROUPS: dict[str, Group] = {}
+"""The groups by name; each module that calls kernels registers its own
+(:func:`register_group`)."""
+
+
+def register_group(name: str, what: str, kernels: tuple[Any, ...],
+                   warm: Callable[[], Any]) -> None:
+    """Register the kernel group ``name`` (see :class:`Group`)."""
+    GROUPS[name] = Group(what, kernels, warm)
+
+
+def kernels_ready(group: str) -> bool:
     """True when the compiled kernels run here (numba imports), after compiling the kernels of
     ``group`` (:data:`GROUPS`; or loading them from numba's cache) on its first use. Without
     numba, warns once (naming the reason) and returns False: the callers then run the NumPy
@@ -135,9 +146,9 @@ def kernels_ready(group: str = "serial") -> bool:
                           f"{UNAVAILABLE}", RuntimeWarning, stacklevel=3)
         return False
     if group not in _WARM.groups:
-        what, names = GROUPS[group]
         _WARM.groups.add(group)
-        warm_up(what, [getattr(kn, name) for name in names], lambda: _warm_kernels(group))
+        g = GROUPS[group]
+        warm_up(g.what, g.kernels, g.warm)
     return True
 
 
@@ -178,26 +189,3 @@ def kernel_array(x: Any, dtype: Any, shape: tuple[int, ...], name: str) -> np.nd
     if x.shape != shape:
         raise ValueError(f"{name} has shape {x.shape}; expected {shape}")
     return x
-
-
-def _warm_kernels(group: str) -> None:
-    """Run the kernels of ``group`` once through their callers (compiles them, or loads them
-    from numba's cache): a plate batch's step; for the serial group also :func:`plant_step`,
-    :func:`measure`, the observer and the noise streams on one plate."""
-    from snnctl.envs.ball_on_plate import PlateBatch
-    from snnctl.physics.decision import DecisionParams
-    from snnctl.physics.observer import observer_init, observer_update
-    from snnctl.physics.params import PlantParams
-    from snnctl.physics.plant import measure, plant_step
-
-    params = PlantParams()
-    n = 1 if group == "serial" else PARALLEL_MIN_PLATES
-    batch = PlateBatch(params, DecisionParams(), n)
-    batch.reset(np.arange(n))
-    if group != "threaded plant":
-        batch.step(np.zeros((n, 2)))
-    if group != "threaded batch":
-        plant_step(batch.state, np.zeros((n, 2)), params, batch.noise.next())
-    if group == "serial":
-        measure(batch.state, params, batch.noise.next())
-        observer_update(observer_init(params, 1), np.zeros((1, 2)), np.zeros((1, 2)), params)

@@ -23,10 +23,12 @@ from typing import NamedTuple
 import numpy as np
 
 from snnctl.physics import kernels as kn
-from snnctl.physics.compiled import kernel_array, kernels_ready, per_params
+from snnctl.physics.compiled import kernel_array, kernels_ready, per_params, register_group
 from snnctl.physics.params import PlantParams
 
 FLOAT = np.float64
+OBSERVER_GROUP = "observer"
+"""The compiled group of the observer (:func:`snnctl.physics.compiled.kernels_ready`)."""
 
 
 class ObserverState(NamedTuple):
@@ -158,7 +160,7 @@ def observer_update(state: ObserverState, pos_meas_m: np.ndarray, cmd_rad: np.nd
     (:func:`snnctl.physics.kernels.observe_axis` per plate and axis); where numba cannot run, its
     NumPy twin :func:`observer_update_reference` (the same numbers).
     """
-    if not kernels_ready():
+    if not kernels_ready(OBSERVER_GROUP):
         return observer_update_reference(state, pos_meas_m, cmd_rad, params)
     est = kernel_array(state.est, FLOAT, np.shape(state.est), "state.est")
     if est.ndim != 3 or est.shape[1:] != (2, 3):
@@ -273,3 +275,11 @@ def predict_ahead(pos_m: np.ndarray, vel_m_s: np.ndarray, commands: CommandModel
         p, v, a = _model_predict(np.stack([p, v, a], axis=-1), commands.queue_rad[:, i, :], m)
     return p, v
 
+
+def _warm_observer() -> None:
+    """Run the observer's update once on one plate."""
+    params = PlantParams()
+    observer_update(observer_init(params, 1), np.zeros((1, 2)), np.zeros((1, 2)), params)
+
+
+register_group(OBSERVER_GROUP, "the plate's observer", (kn.observe_batch,), _warm_observer)

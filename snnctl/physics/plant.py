@@ -39,11 +39,17 @@ from snnctl.physics.compiled import (
     kernel_array,
     kernels_ready,
     per_params,
+    register_group,
     run_kernel,
 )
 from snnctl.physics.params import PlantParams
 
 FLOAT = np.float64
+PLANT_GROUP = "plant"
+"""The compiled group of the plant step, the sensor and the noise streams
+(:func:`snnctl.physics.compiled.kernels_ready`)."""
+THREADED_GROUP = "threaded plant"
+"""The compiled group of the threaded plant step (large batches)."""
 
 
 class PlantState(NamedTuple):
@@ -197,7 +203,7 @@ class NoiseStreams:
         """One period's noise for every plate; plates outside ``active`` (B,) bool draw
         nothing and get zeros (compiled: :func:`snnctl.physics.kernels.take_noise`; NumPy twin
         :meth:`next_reference`)."""
-        if not kernels_ready():
+        if not kernels_ready(PLANT_GROUP):
             return self.next_reference(active)
         n = len(self.generators)
         act = (np.ones(n, dtype=bool) if active is None
@@ -357,7 +363,7 @@ def plant_step(state: PlantState, cmd_rad: np.ndarray, params: PlantParams,
     """
     pos = np.asarray(state.pos_m)
     batch = pos.shape[0] if pos.ndim == 2 else -1
-    if not kernels_ready("threaded plant" if batch >= PARALLEL_MIN_PLATES else "serial"):
+    if not kernels_ready(THREADED_GROUP if batch >= PARALLEL_MIN_PLATES else PLANT_GROUP):
         return plant_step_reference(state, cmd_rad, params, noise)
     s = check_state(state, params)
     pair = s.pos_m.shape
@@ -482,7 +488,7 @@ def measure(state: PlantState, params: PlantParams, noise: StepNoise) -> np.ndar
     """Touch-screen reading (B, 2): true position + Gaussian noise, quantised (compiled:
     :func:`snnctl.physics.kernels.measure_plate`; NumPy twin :func:`measure_reference`)."""
     pos = np.asarray(state.pos_m)
-    if not kernels_ready():
+    if not kernels_ready(PLANT_GROUP):
         return measure_reference(state, params, noise)
     pos = kernel_array(pos, FLOAT, pos.shape, "state.pos_m")
     if pos.ndim != 2 or pos.shape[1] != 2:
@@ -501,3 +507,21 @@ def measure_reference(state: PlantState, params: PlantParams, noise: StepNoise) 
     if params.pos_quant_m > 0:
         pos = np.round(pos / params.pos_quant_m) * params.pos_quant_m
     return pos
+
+
+def _warm_plant(batch: int) -> None:
+    """Run the plant step (and for one plate the sensor and the noise streams) once."""
+    params = PlantParams()
+    rng = np.random.default_rng(0)
+    noise = NoiseStreams(params, [np.random.default_rng(k) for k in range(batch)])
+    state = initial_state(params, rng, batch)
+    plant_step(state, np.zeros((batch, 2)), params, noise.next())
+    if batch == 1:
+        measure(state, params, noise.next())
+
+
+register_group(PLANT_GROUP, "the plate's kernels (physics, sensor, noise)",
+               (kn.plant_serial, kn.measure_batch, kn.take_noise_batch),
+               lambda: _warm_plant(1))
+register_group(THREADED_GROUP, "the threaded plant step", (kn.plant_parallel,),
+               lambda: _warm_plant(PARALLEL_MIN_PLATES))

@@ -28,9 +28,12 @@ CHECKPOINT_FILE = "checkpoint.pt"
 """Name of the run's checkpoint in its folder."""
 CHECKPOINT_FORMAT = "snnctl-checkpoint"
 """The ``"format"`` entry that marks a file as an snnctl run checkpoint."""
-CHECKPOINT_VERSION = 2
-"""Format version of ``checkpoint.pt``: 2 = plain data (version 1 pickled Python objects and
-is read only by ``snnctl-migrate-checkpoint``, :mod:`snnctl.runs.migrate`)."""
+CHECKPOINT_VERSION = 3
+"""Format version of ``checkpoint.pt``: 3 = plain data naming the run's plant kind. Version 2
+(plain data without it) is read as version 3 (:func:`upgrade_v2`); version 1 pickled Python
+objects and is read only by ``snnctl-migrate-checkpoint`` (:mod:`snnctl.runs.migrate`)."""
+UPGRADABLE_VERSIONS = (2,)
+"""Earlier plain-data versions read (and upgraded in memory) as this one."""
 CHECKPOINT_KEYS = ("format", "version", *plaindata.STORED_KEYS)
 """Entries of a format-2 file: the marks, the :class:`Checkpoint` fields as JSON text (tensors
 replaced by references) and the tensor buffers they refer to."""
@@ -45,6 +48,7 @@ CONFIG_DATACLASSES = {
     "PlantParams": ("snnctl.physics.params", "PlantParams"),
     "DecisionParams": ("snnctl.physics.decision", "DecisionParams"),
     "CartPoleParams": ("snnctl.tasks.cartpole", "CartPoleParams"),
+    "CartPoleEnvParams": ("snnctl.envs.cartpole", "CartPoleEnvParams"),
     "MetricsParams": ("snnctl.metrics", "MetricsParams"),
     "BDMSNNConfig": ("snnctl.snn.config", "BDMSNNConfig"),
     "PDConfig": ("snnctl.baselines.classical", "PDConfig"),
@@ -82,9 +86,9 @@ class Checkpoint:
     controller: dict[str, Any]
     """The controller's ``state_dict()``; numpy arrays in it are read back as tensors."""
     env: dict[str, Any] | None
-    """The env's ``get_state()`` (:mod:`snnctl.envs.state_io`); None for a real plate."""
+    """The env's ``get_state()`` (:mod:`snnctl.physics.state_io`); None for a real plate."""
     obs: np.ndarray
-    """(4,) the observation the next step acts on."""
+    """The observation the next step acts on (the plate's: ``(4,)``)."""
     trajectory: dict[str, np.ndarray]
     """The trajectory columns so far, ``step`` rows each."""
     config_text: str = ""
@@ -104,8 +108,9 @@ class Checkpoint:
         if self.controller_name != self.spec.controller:
             raise ValueError(f"controller_name={self.controller_name!r} is not the spec's "
                              f"controller {self.spec.controller!r}")
-        if np.shape(self.obs) != (4,):
-            raise ValueError(f"obs has shape {np.shape(self.obs)}; expected (4,)")
+        if np.ndim(self.obs) != 1:
+            raise ValueError(f"obs has shape {np.shape(self.obs)}; expected one observation "
+                             f"(N,)")
         bad = {k: np.shape(v) for k, v in self.trajectory.items()
                if np.shape(v) != (self.step,)}
         if bad:
@@ -177,7 +182,7 @@ def decode_checkpoint(data: Any, p: Path) -> Checkpoint:
                                  f"snnctl checkpoint is a dict with format="
                                  f"{CHECKPOINT_FORMAT!r})")
     version = data.get("version")
-    if version != CHECKPOINT_VERSION:
+    if version != CHECKPOINT_VERSION and version not in UPGRADABLE_VERSIONS:
         if isinstance(version, int) and not isinstance(version, bool) \
                 and version > CHECKPOINT_VERSION:
             problem = (f"format version {version} is newer than this snnctl reads "
@@ -193,6 +198,8 @@ def decode_checkpoint(data: Any, p: Path) -> Checkpoint:
                                  f"{list(CHECKPOINT_KEYS)}")
     try:
         body = plaindata.from_stored({k: data[k] for k in plaindata.STORED_KEYS})
+        if version == 2:
+            body = upgrade_v2(body)
         return plaindata.from_plain(body, Checkpoint, "")
     except plaindata.PlainDataError as exc:
         raise CheckpointError(p, f"malformed: {exc}") from None
@@ -213,3 +220,27 @@ def _describe(data: Any) -> str:
         keys = sorted(map(str, data))
         return f"a dict of {keys[:5]}{' ...' if len(keys) > 5 else ''}"
     return f"a {type(data).__module__}.{type(data).__qualname__}"
+
+
+def upgrade_v2(body: Any) -> Any:
+    """The plain data of a format-2 checkpoint as format 3: its spec names its plant kind
+    (``plant_kind``: the beam for a one-axis plate, CartPole for a CartPole task, else the
+    plate), and a CartPole run's env id moves from its task config to its plant's. Anything
+    else is left for the decoder to check."""
+    spec = body.get("spec") if isinstance(body, dict) else None
+    if not isinstance(spec, dict) or "plant_kind" in spec:
+        return body
+    task, plant = spec.get("task"), spec.get("plant")
+    if isinstance(task, dict) and task.get(plaindata.TAG) == "CartPoleParams":
+        spec["plant_kind"] = "cartpole"
+        spec["plant"] = {plaindata.TAG: "CartPoleEnvParams",
+                         "env_id": task.pop("env_id", "CartPole-v1")}
+        controller = body.get("controller")
+        decision = controller.get("decision") if isinstance(controller, dict) else None
+        if isinstance(decision, dict):
+            decision.pop("env_id", None)
+    elif isinstance(plant, dict) and plant.get("axes") == 1:
+        spec["plant_kind"] = "beam"
+    else:
+        spec["plant_kind"] = "plate"
+    return body

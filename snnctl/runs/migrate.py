@@ -76,8 +76,8 @@ def legacy_globals() -> list[tuple[Callable[..., Any], str]]:
 
     from snnctl.baselines.classical import LQRConfig, PDConfig
     from snnctl.baselines.ppo_config import PPOConfig
-    from snnctl.envs.ball_on_plate import PlateBatch
-    from snnctl.envs.state_io import BIT_GENERATORS
+    from snnctl.physics.batch import PlateBatch
+    from snnctl.physics.state_io import BIT_GENERATORS
     from snnctl.hardware.config import SerialConfig
     from snnctl.metrics import MetricsParams
     from snnctl.physics.decision import DecisionParams
@@ -161,7 +161,7 @@ def migrate_checkpoint(old: str | Path, new: str | Path) -> Path:
 
 def _converted(state: dict) -> Checkpoint:
     """The :class:`Checkpoint` of an unpickled format-1 state dict."""
-    from snnctl.envs.state_io import plate_batch_to_data
+    from snnctl.physics.state_io import plate_batch_to_data
 
     env = state.get("env")
     env_data = None
@@ -184,29 +184,3 @@ def _rebuilt(obj: Any) -> Any:
         return type(obj)(**{f.name: _rebuilt(values[f.name]) for f in dataclasses.fields(obj)
                             if f.init and f.name in values})
     return obj
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Console entry point ``snnctl-migrate-checkpoint OLD NEW``."""
-    parser = argparse.ArgumentParser(
-        prog="snnctl-migrate-checkpoint",
-        description="Convert a format-1 snnctl checkpoint (a pickle) into format "
-                    f"{CHECKPOINT_VERSION} (plain data). WARNING: reading a format-1 "
-                    "checkpoint unpickles it, which runs any code the file names; use this "
-                    "only on checkpoints from a source you trust.")
-    parser.add_argument("old", help="format-1 checkpoint.pt, or its run folder")
-    parser.add_argument("new", help="where to write the converted checkpoint (a new file)")
-    args = parser.parse_args(argv)
-    print(WARNING, file=sys.stderr)
-    try:
-        out = migrate_checkpoint(args.old, args.new)
-    except ValueError as exc:
-        print(f"snnctl-migrate-checkpoint: error: {exc}", file=sys.stderr)
-        return 2
-    print(f"snnctl-migrate-checkpoint: wrote {out} (format {CHECKPOINT_VERSION}, plain data) "
-          f"from {checkpoint_path(args.old)}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -6,8 +6,8 @@ run computes and writes its metrics.
 The runner starts a :class:`PlotWorker` when the run begins (a context manager: leaving it
 stops the worker), :meth:`PlotWorker.submit` s one :class:`PlotJob` when the trajectory is on
 disk, and :meth:`PlotWorker.wait` s before it returns, so the figures are there when the run
-is. The job is plain JSON on the worker's stdin (the name of a function of
-:mod:`snnctl.experiments.plots` and its keyword arguments); the worker runs exactly what
+is. The job is plain JSON on the worker's stdin (the plant kind whose figures it draws,
+:meth:`snnctl.plants.base.Plant.draw`, and their keyword arguments); the worker runs exactly what
 :func:`run_plot_job` runs in process, so the figures are the same whichever draws them. If
 the worker cannot start or has died, the job runs in process (a dead worker's error is
 logged); if the job fails, :meth:`PlotWorker.wait` raises with the worker's error. Leaving
@@ -28,12 +28,12 @@ import sys
 import tempfile
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, NamedTuple
+from typing import IO, Any
+
+from snnctl.plants.base import PLANTS, PlotJob
 
 log = logging.getLogger(__name__)
 
-PLOT_FUNCTIONS = ("plot_run", "plot_returns")
-"""The functions of :mod:`snnctl.experiments.plots` a job may name."""
 WAIT_TIMEOUT_S = 600.0
 """Longest wait for the worker's figures before it is stopped and the run fails."""
 ERROR_TAIL_CHARS = 4000
@@ -46,36 +46,21 @@ WORKER_NICENESS = 10
 """How much lower the worker's scheduling priority is than the run's (POSIX ``nice``)."""
 _BOOT = ("import sys; root = {root!r}; sys.path.pop(0); "
          "sys.path.insert(0, root) if root not in sys.path else None; "
-         "from snnctl.runs.plot_worker import main; sys.exit(main())")
+         "from snnctl.runs.plot_worker import main; sys.exit(main({kind!r}))")
 """The worker's ``-c`` program: the snnctl this process imported (not one in the working
 directory; its folder first on the path only if it is not on it already)."""
 
 
-class PlotJob(NamedTuple):
-    """One call of a plotting function: ``snnctl.experiments.plots.<function>(**kwargs)``."""
-
-    function: str
-    """One of :data:`PLOT_FUNCTIONS`."""
-    kwargs: dict[str, Any]
-    """Its keyword arguments, plain JSON (paths as strings)."""
-    needs_metrics: bool
-    """True if the function reads ``metrics.json`` (submit it only after that is written)."""
-
-
-def run_plot_job(function: str, kwargs: dict[str, Any]) -> None:
+def run_plot_job(job: PlotJob) -> None:
     """Run one plot job in this process (the worker's and the fallback's one code path)."""
-    if function not in PLOT_FUNCTIONS:
-        raise ValueError(f"plot function {function!r} is unknown; allowed: {PLOT_FUNCTIONS}")
-    from snnctl.experiments import plots
-
-    getattr(plots, function)(**kwargs)
+    PLANTS.get(job.plant).draw(**job.kwargs)
 
 
 class PlotWorker:
     """The worker process of one run (see the module docstring); ``start=False``: no process,
     the job runs in process when it is submitted."""
 
-    def __init__(self, start: bool = True) -> None:
+    def __init__(self, kind: str, start: bool = True) -> None:
         self._errors: IO[bytes] | None = None
         self._proc: subprocess.Popen[bytes] | None = None
         self._job: PlotJob | None = None
@@ -90,7 +75,8 @@ class PlotWorker:
             detach = {"creationflags": getattr(subprocess, "CREATE_NEW_PROCESS_GROUP", 0)}
         try:
             self._errors = tempfile.TemporaryFile()
-            self._proc = subprocess.Popen([sys.executable, "-c", _BOOT.format(root=root)],
+            self._proc = subprocess.Popen([sys.executable, "-c",
+                                           _BOOT.format(root=root, kind=kind)],
                                           stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                                           stderr=self._errors, env=env, **detach)
         except OSError as exc:
@@ -112,8 +98,7 @@ class PlotWorker:
         proc = self._proc
         if proc is not None and proc.poll() is None and proc.stdin is not None:
             try:
-                proc.stdin.write(json.dumps({"function": job.function,
-                                             "kwargs": job.kwargs}).encode() + b"\n")
+                proc.stdin.write(json.dumps(job._asdict()).encode() + b"\n")
                 proc.stdin.close()
                 return
             except OSError:                         # it died meanwhile: draw here instead
@@ -124,7 +109,7 @@ class PlotWorker:
             log.warning("the plot worker ended (status %s) before its job; the figures are "
                         "drawn in process. Its output: %s", code, self._last_errors or "none")
         self._job = None
-        run_plot_job(job.function, job.kwargs)
+        run_plot_job(job)
 
     def wait(self) -> None:
         """Wait for the submitted job's figures; raises ``RuntimeError`` with the worker's
@@ -142,8 +127,8 @@ class PlotWorker:
         errors = self._read_errors()
         if code != 0:
             what = "timed out" if code is None else f"exited with status {code}"
-            raise RuntimeError(f"the plot worker {what} drawing {job.function}"
-                               f"({job.kwargs.get('run_dir')}):\n{errors}")
+            raise RuntimeError(f"the plot worker {what} drawing the {job.plant} figures of "
+                               f"{job.kwargs.get('run_dir')}:\n{errors}")
         if errors:
             sys.stderr.write(errors)               # its warnings, as if drawn in process
 
@@ -176,18 +161,15 @@ class PlotWorker:
         return text
 
 
-def main() -> int:
-    """The worker: import the plotting stack and warm it up, then run the one job read from
-    stdin (none if stdin closes first)."""
+def main(kind: str) -> int:
+    """The worker: import the plotting stack and warm it up with the figures of the plant
+    kind ``kind``, then run the one job read from stdin (none if stdin closes first)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if hasattr(os, "nice"):
         os.nice(WORKER_NICENESS)
-    from snnctl.experiments import plots
-
-    plots.warm_up()                                  # (the work done ahead of the job)
+    PLANTS.get(kind).warm_up()                       # (the work done ahead of the job)
     line = sys.stdin.readline()
     if not line.strip():
         return 0                                     # closed without a job
-    job = json.loads(line)
-    run_plot_job(str(job["function"]), dict(job["kwargs"]))
+    run_plot_job(PlotJob(**json.loads(line)))
     return 0

@@ -16,6 +16,8 @@ from typing import Any
 import numpy as np
 from torch.utils.tensorboard.summary import scalar
 
+from snnctl.loop.core import Callback, ClosedLoop
+
 RASTER_SCALE_PX = 4
 """Each spike of the raster image is drawn as a square of this many pixels."""
 RASTER_GAP_PX = 2
@@ -117,3 +119,13 @@ def _flatten(prefix: str, d: Mapping[str, Any]) -> dict[str, float]:
         elif isinstance(v, (int, float)) and not isinstance(v, bool):
             out[key] = float(v)
     return out
+
+
+class TensorBoard(Callback):
+    """The loop's TensorBoard logging: :class:`RunLogger` on every step."""
+
+    def __init__(self, logger: RunLogger, summary: Any):
+        self.logger, self.summary = logger, summary
+
+    def on_step(self, loop: ClosedLoop, row: Mapping[str, Any]) -> None:
+        self.logger.log_step(loop.state.step, row, self.summary(row), loop.controller)

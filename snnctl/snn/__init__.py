@@ -11,14 +11,14 @@ from snnctl.snn.bdm import (
     Traces,
 )
 from snnctl.snn.config import BDMSNNConfig
-from snnctl.snn.lif import LIF, LIFParams, LIFState, lif_closed_form, lif_init, lif_step
+from snnctl.snn.lif import LIFParams, LIFState, lif_closed_form, lif_init, lif_step
 from snnctl.snn.plasticity import TraceParams
 from snnctl.snn.projections import PlasticProjection, Projection, make_mask
 from snnctl.snn.rstdp import BraincogRSTDP, RSTDPRule, SnnctlRSTDP, make_rule
 
 __all__ = [
     "BDMSNN", "Decision", "POPULATIONS", "PROJECTIONS", "PopulationSpec", "ProjectionSpec",
-    "Traces", "BDMSNNConfig", "LIF", "LIFParams", "LIFState", "lif_closed_form", "lif_init",
+    "Traces", "BDMSNNConfig", "LIFParams", "LIFState", "lif_closed_form", "lif_init",
     "lif_step", "TraceParams", "PlasticProjection", "Projection", "make_mask", "BraincogRSTDP",
     "RSTDPRule", "SnnctlRSTDP", "make_rule",
 ]

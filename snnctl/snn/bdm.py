@@ -51,7 +51,7 @@ import torch
 from torch import nn
 
 from snnctl.snn.config import BDMSNNConfig
-from snnctl.snn.lif import LIF
+from snnctl.snn.lif import LIFParams
 from snnctl.snn.nograd import no_grad
 from snnctl.snn.noise import mix_seed
 from snnctl.snn.plasticity import TraceParams
@@ -211,7 +211,8 @@ class BDMSNN(nn.Module):
             self.slices[name] = slice(start, start + n)
             start += n
         self.n_neurons = start
-        self.neurons = LIF(config.lif_params())
+        self.lif_params: LIFParams = config.lif_params()
+        """The parameters of every neuron (one LIF type for every population)."""
         bias = torch.zeros(self.n_neurons, dtype=self.dtype)
         for p in POPULATIONS:
             if p.bias_field is not None:
@@ -295,7 +296,6 @@ class BDMSNN(nn.Module):
         """Clear every membrane (weights and visits are kept). Every decision starts from
         rest anyway: nothing of a decision carries into the next but the weights, the visit
         counts and the noise positions."""
-        self.neurons.reset_state()
 
     def _apply(self, fn: Callable[[torch.Tensor], torch.Tensor], *args: Any,
                **kwargs: Any) -> BDMSNN:

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
-from torch import nn
 
 
 @dataclass(frozen=True)
@@ -151,33 +150,3 @@ def lif_closed_form(v0: float, current: float, t_steps: torch.Tensor, params: LI
         return params.v_rest + (v0 - params.v_rest) + current * t
     e = torch.exp(-lam * t)
     return params.v_rest + (v0 - params.v_rest) * e + current * (1 - e) / lam
-
-
-class LIF(nn.Module):
-    """Thin module around :func:`lif_step`; keeps the membranes as a (non-persistent) buffer.
-
-    ``forward(current)`` advances one step and returns the spikes as floats (0/1) of the
-    current's shape; the state is (re)allocated at the current's shape when it changes.
-    Forward hooks on this module see every step's spikes (used by the learning rules).
-    """
-
-    v: torch.Tensor
-    """Membranes of the last step's shape (a non-persistent buffer)."""
-
-    def __init__(self, params: LIFParams):
-        super().__init__()
-        self.params = params
-        self.register_buffer("v", torch.zeros(0), persistent=False)
-
-    def reset_state(self) -> None:
-        """Every membrane back to rest (shape kept)."""
-        if self.v.numel():
-            self.v = torch.full_like(self.v, float(self.params.v_rest))
-
-    def forward(self, current: torch.Tensor) -> torch.Tensor:
-        if self.v.shape != current.shape:
-            self.v = lif_init(tuple(current.shape), self.params, current.dtype,
-                              current.device).v
-        state, spikes = lif_step(LIFState(self.v), current, self.params)
-        self.v = state.v
-        return spikes.to(current.dtype)

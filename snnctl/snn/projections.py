@@ -138,16 +138,12 @@ class Projection(nn.Module):
         """Signed weight matrix ``(pre, post)``: sign * max(weight, 0) on the mask, else 0."""
         return self.sign * self.weight.clamp_min(0) * self.mask
 
-    def forward(self, pre: torch.Tensor) -> torch.Tensor:
-        """Current ``(B, post)`` from pre-synaptic spikes ``(B, pre)``."""
-        return pre @ self.effective()
-
 
 class PlasticProjection(nn.Module):
     """Masked, signed weights with one value per synapse and per network: ``(B, n_syn)``.
 
-    The network calls it every step with the pre-synaptic spikes; learning rules attach forward
-    hooks to it and change ``weight`` in place under ``torch.no_grad()``.
+    The backends read its synapses (``pre_idx``, ``post_idx``) and weights; learning rules
+    change ``weight`` in place under ``torch.no_grad()``.
     """
 
     mask: torch.Tensor
@@ -177,8 +173,6 @@ class PlasticProjection(nn.Module):
         self.register_buffer("pre_idx", pre_idx.clone())
         self.register_buffer("post_idx", post_idx.clone())
         self.register_buffer("post_action", post_idx % na)
-        # One synapse per post neuron, in post order: the current is a plain product.
-        self._direct = bool(torch.equal(post_idx, torch.arange(mask.shape[1])))
         self.register_buffer("weight", torch.full((1, pre_idx.numel()), float(weight),
                                                   dtype=dtype))
 
@@ -209,13 +203,3 @@ class PlasticProjection(nn.Module):
                           dtype=self.weight.dtype, device=self.weight.device)
         out[:, self.pre_idx, self.post_idx] = self.sign * self.weight
         return out
-
-    def forward(self, pre: torch.Tensor) -> torch.Tensor:
-        """Current ``(B, post)`` from pre-synaptic spikes ``(B, pre)``."""
-        syn = torch.index_select(pre, 1, self.pre_idx) * self.weight
-        if self.sign != EXCITATORY:
-            syn = syn * self.sign
-        if self._direct:
-            return syn
-        out = torch.zeros(pre.shape[0], self.n_post, dtype=pre.dtype, device=pre.device)
-        return out.index_add_(1, self.post_idx, syn)

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from snnctl.tasks import observation_batch
+from snnctl.tasks.base import observation_batch
 
 DEG = math.pi / 180.0
 """Radians per degree (Barto et al. give their box edges in degrees)."""
@@ -31,12 +31,11 @@ OBS_DIM = 4
 
 @dataclass(frozen=True)
 class CartPoleParams:
-    """The CartPole task: its env, BOXES edges (sorted, each variable's bins between and
+    """The CartPole task (the env is the plant's, :class:`snnctl.envs.cartpole.
+    CartPoleEnvParams`): BOXES edges (sorted, each variable's bins between and
     beyond them) and reward. Solved: the mean return of the last ``solved_window`` episodes
     reaches ``solved_return`` (Gymnasium's definition for CartPole-v1)."""
 
-    env_id: str = "CartPole-v1"
-    """The Gymnasium env (unmodified)."""
     x_edges_m: tuple[float, ...] = (-0.8, 0.8)
     """Cart position bin edges."""
     x_dot_edges_m_s: tuple[float, ...] = (-0.5, 0.5)

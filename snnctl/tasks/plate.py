@@ -17,7 +17,7 @@ from snnctl.physics.observer import (
     predict_ahead,
 )
 from snnctl.physics.params import PlantParams
-from snnctl.tasks import observation_batch
+from snnctl.tasks.base import observation_batch
 
 AXES = 2
 """Networks per plate (x, y)."""

@@ -8,7 +8,7 @@
 # critic rate (the TD errors of a failure-only signal are small) and a critic horizon of 20
 # steps. `python benchmarks/cartpole_ase.py` shows the same dependencies in the tabular form.
 defaults:
-  - bdm_snn_schema
+  - /schema/controller/bdm_snn@_here_
   - _self_
 name: bdm_snn
 td_discount: 0.95

@@ -1,5 +1,5 @@
 # Discrete LQR with servo lag and delay states (snnctl.baselines.classical.LQRConfig).
 defaults:
-  - lqr_schema
+  - /schema/controller/lqr@_here_
   - _self_
 name: lqr

@@ -1,5 +1,5 @@
 # PD on measured position and observed velocity (snnctl.baselines.classical.PDConfig).
 defaults:
-  - pd_schema
+  - /schema/controller/pd@_here_
   - _self_
 name: pd

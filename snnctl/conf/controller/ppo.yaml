@@ -1,5 +1,5 @@
 # The PPO baseline: trained in mode=ppo, or loaded from checkpoint=RUN_DIR elsewhere.
 defaults:
-  - ppo_schema
+  - /schema/controller/ppo@_here_
   - _self_
 name: ppo

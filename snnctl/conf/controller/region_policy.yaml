@@ -1,5 +1,5 @@
 # A fixed policy over the discrete states (accelerate toward the target).
 defaults:
-  - region_policy_schema
+  - /schema/controller/region_policy@_here_
   - _self_
 name: region_policy

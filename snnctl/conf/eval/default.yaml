@@ -1,4 +1,4 @@
 # Metrics parameters (shared/spec/metrics.md); fs_hz and the target half width follow the run.
 defaults:
-  - eval_schema
+  - /schema/eval/default@_here_
   - _self_

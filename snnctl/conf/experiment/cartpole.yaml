@@ -6,6 +6,7 @@
 #   snnctl +experiment=cartpole seed=S
 #   snnctl +experiment=cartpole controller=ppo seed=S      # SB3 PPO, scored by its training
 defaults:
+  - override /plant: cartpole
   - override /task: cartpole
   - override /controller: bdm_snn_cartpole
   - override /ppo: cartpole

@@ -1,6 +1,6 @@
 # A one-axis ball-and-beam: the plate's physics on the x axis only (the ball stays on the
 # beam at y = target; the y command is ignored). One network controls it (issue 17).
 defaults:
-  - plant_schema
+  - /schema/plant/beam@_here_
   - _self_
 axes: 1

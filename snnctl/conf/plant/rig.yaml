@@ -1,5 +1,5 @@
 # Real-rig mode: walls at the edge (the ball bounces instead of ending the episode).
 defaults:
-  - plant_schema
+  - /schema/plant/plate@_here_
   - _self_
 walls: true

@@ -2,7 +2,7 @@
 # RL Baselines3 Zoo's tuned CartPole-v1 hyperparameters (its linear learning-rate and clip
 # schedules taken at their starting values). The plate-only fields are unused.
 defaults:
-  - ppo_schema
+  - /schema/ppo/default@_here_
   - _self_
 total_timesteps: 250000
 n_envs: 8

@@ -1,4 +1,4 @@
 # The serial link of mode=serial (snnctl.hardware.config.SerialConfig).
 defaults:
-  - serial_schema
+  - /schema/serial/default@_here_
   - _self_

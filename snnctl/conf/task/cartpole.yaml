@@ -5,6 +5,5 @@
 # failure signal as the reward (-1 when the pole falls or the cart leaves the track, else 0)
 # for the TD critic (reward: env gives the env's +1 per step instead).
 defaults:
-  - cartpole_schema
+  - /schema/task/cartpole@_here_
   - _self_
-kind: cartpole

@@ -3,6 +3,6 @@
 # shaped reward, the decoder's tilt per region. The default task.
 # The state space follows the controller's `state_space` when it has one.
 defaults:
-  - task_schema
+  - /schema/task/plate@_here_
   - _self_
 state_space: ${oc.select:controller.state_space,9}

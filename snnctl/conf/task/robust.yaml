@@ -9,7 +9,7 @@
 #   |F| <= 1, -5 when the ball leaves the plate (no state->action table, no teacher);
 # - a decision holds its action for 3 control steps (semi-MDP credit).
 defaults:
-  - task_schema
+  - /schema/task/plate@_here_
   - _self_
 encoder: sliding
 sliding_lambda_s: 0.3

@@ -141,7 +141,7 @@ def _graph(net: BDMSNN) -> _Graph:
     posts = sorted(set(cols[1]))
     post_slot = np.full(N, -1, dtype=np.int64)
     post_slot[posts] = np.arange(len(posts))
-    lif = net.neurons.params
+    lif = net.lif_params
     has_floor = lif.v_floor != -math.inf
     skip = lif.v_rest == 0 and lif.threshold >= 0 and (not has_floor or lif.v_floor <= 0)
     always = (torch.nonzero(net.bias != 0).flatten().numpy() if skip

@@ -71,7 +71,7 @@ class ReferenceBackend:
             pre, post = net.synapses(name)
             plastic.append((pre, post, (proj.sign * proj.weight).to(f64)))
         learn = _TraceRun(net, traces, B) if traces is not None else None
-        lif = net.neurons.params
+        lif = net.lif_params
         pm = net.slices[READOUT_POPULATION]
         v = LIFState(torch.full((B, N), lif.v_rest, dtype=dt, device=dev))   # from rest
         spikes = torch.zeros(B, N, dtype=torch.bool, device=dev)

@@ -1,37 +1,33 @@
-"""File formats of a run folder (issue 4): ``trajectory.csv`` and ``metrics.json``.
+"""File formats of a run folder: ``trajectory.csv`` and ``metrics.json``.
 
-Used by the runner (which writes them) and by the comparison (which reads them). Both writers
-are atomic (:mod:`snnctl.common.io`): a reader never sees a half-written file.
+Written by the run folders (:mod:`snnctl.runs`), read by the plants' figures and the
+comparison. Both writers are atomic (:mod:`snnctl.common.io`): a reader never sees a
+half-written file.
 
 ``trajectory.csv``: one header line with the column names, then one row per control step.
-The standard columns (:data:`TRAJECTORY_COLUMNS`) come first in that order, then any extra
-columns the writer was given, sorted by name. Floats are written with 17 significant digits
-(they read back bit for bit); integer columns as integers; ``in_target`` as 0/1.
-
-Column meanings (units in the names): ``step`` control step index; ``t_s`` plant time after
-the step; ``x_m``, ``y_m`` the ball's *measured* position (what the controller saw);
-``true_x_m``, ``true_y_m`` its *true* position (what the metrics use); ``vx_m_s``, ``vy_m_s``
-the observed velocity; ``target_x_m``, ``target_y_m`` the set point; ``tilt_cmd_x_rad``,
-``tilt_cmd_y_rad`` the commanded tilt; ``state_x``, ``state_y`` the per-axis discrete state;
-``action_x``, ``action_y`` the controller's action (fraction of max tilt, in [-1, 1]);
-``reward_x``, ``reward_y`` the per-axis reward; ``in_target`` both axes within the target
-region (true position); ``decision_us`` wall time of the controller's decision, µs.
+The plant's standard columns (its kind's ``columns``, documented with the kind:
+:mod:`snnctl.plants.plate`, :mod:`snnctl.plants.cartpole`) come first in that order, then any
+extra columns (what the controller recorded), sorted by name. Floats are written with 17
+significant digits (they read back bit for bit); the columns of :data:`INT_COLUMNS` as
+integers and of :data:`BOOL_COLUMNS` as 0/1.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from snnctl.common.io import PathLike, atomic_write_json, atomic_write_text
-from snnctl.metrics import META_KEYS, REQUIRED_METRIC_KEYS, MetricsParams, compute_metrics
+from snnctl.metrics import META_KEYS
 
 TRAJECTORY_FILE = "trajectory.csv"
 """Name of the per-step trajectory file in a run folder."""
@@ -42,25 +38,10 @@ PLOTS_DIR = "plots"
 HYDRA_DIR = ".hydra"
 """Hydra's record of the config and overrides in a run folder."""
 
-TRAJECTORY_COLUMNS = (
-    "step", "t_s", "x_m", "y_m", "true_x_m", "true_y_m", "vx_m_s", "vy_m_s",
-    "target_x_m", "target_y_m", "tilt_cmd_x_rad", "tilt_cmd_y_rad", "state_x", "state_y",
-    "action_x", "action_y", "reward_x", "reward_y", "in_target", "decision_us",
-)
-"""Standard columns of a plate run's ``trajectory.csv``, in file order."""
-CARTPOLE_COLUMNS = ("step", "x_m", "x_dot_m_s", "theta_rad", "theta_dot_rad_s", "state",
-                    "action", "reward", "done", "decision_us")
-"""Standard columns of a CartPole run's (:class:`snnctl.plants.CartPolePlant`): the
-observation after the step, the box the controller saw before it, the env's action and
-reward, and whether the episode ended (terminated or truncated)."""
-INT_COLUMNS = ("step", "state_x", "state_y", "state", "action")
+INT_COLUMNS = ("step", "episode", "env", "state", "state_x", "state_y", "action")
 """Columns stored as integers."""
-BOOL_COLUMNS = ("in_target", "done")
+BOOL_COLUMNS = ("in_target", "predicted", "failed", "done", "decided")
 """Columns stored as 0/1 and read back as bool."""
-CARTPOLE_METRIC_KEYS = ("episodes", "episode_returns", "solved_at_episode",
-                        "env_steps_to_solve", "decision_us_p50", "decision_us_p99", "steps",
-                        "seed", "controller", "mode", "completed")
-"""Keys every CartPole run's ``metrics.json`` has."""
 FLOAT_FORMAT = "%.17g"
 """printf format of float cells: 17 significant digits round-trip an IEEE double exactly."""
 
@@ -91,11 +72,11 @@ def _format(name: str, a: np.ndarray) -> np.ndarray:
 
 
 def write_trajectory_csv(path: PathLike, columns: Mapping[str, Any],
-                         required: tuple[str, ...] = TRAJECTORY_COLUMNS) -> Path:
+                         required: tuple[str, ...] = ()) -> Path:
     """Write ``trajectory.csv`` atomically from a dict of equal-length 1-D columns.
 
-    Every name of ``required`` (the plate's :data:`TRAJECTORY_COLUMNS` by default) must be
-    present and comes first; extra numeric columns are written after them, sorted by name.
+    Every name of ``required`` (the plant's standard columns) must be present and comes
+    first; extra numeric columns are written after them, sorted by name.
     Raises ``ValueError`` naming a missing, malformed or wrong-length column. Returns the
     path.
     """
@@ -120,12 +101,12 @@ def write_trajectory_csv(path: PathLike, columns: Mapping[str, Any],
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
-def read_trajectory_csv(path: PathLike, required: tuple[str, ...] = TRAJECTORY_COLUMNS
+def read_trajectory_csv(path: PathLike, required: tuple[str, ...] = ()
                         ) -> dict[str, np.ndarray]:
     """Read ``trajectory.csv`` into ``{column: (N,) array}`` (file column order).
 
     Integer columns come back as int64, boolean ones as bool, the rest as float64. Raises
-    ``ValueError`` for a missing ``required`` column (the plate's by default), a ragged row or
+    ``ValueError`` for a missing ``required`` column, a ragged row or
     a non-numeric cell, and ``FileNotFoundError`` if the file does not exist.
     """
     path = Path(path)
@@ -176,12 +157,11 @@ def _sanitise(obj: Any) -> Any:
 
 
 def write_metrics_json(path: PathLike, metrics: Mapping[str, Any],
-                       required: tuple[str, ...] = REQUIRED_METRIC_KEYS) -> Path:
+                       required: tuple[str, ...] = ()) -> Path:
     """Write ``metrics.json`` atomically (NaN/inf become ``null``).
 
-    Every key of ``required`` (the plate's
-    :data:`~snnctl.metrics.REQUIRED_METRIC_KEYS` by default) must be present,
-    except in an incomplete run (``completed`` False, which must be given, with ``seed``,
+    Every key of ``required`` (the plant's ``metric_keys``) must be present, except in an
+    incomplete run (``completed`` False, which must be given, with ``seed``,
     ``controller``, ``mode``): its missing metrics are written as ``null``. Raises
     ``ValueError`` naming the missing keys otherwise.
     """
@@ -198,10 +178,10 @@ def write_metrics_json(path: PathLike, metrics: Mapping[str, Any],
     return atomic_write_json(path, _sanitise(body))
 
 
-def read_metrics_json(path: PathLike, required: tuple[str, ...] = REQUIRED_METRIC_KEYS
+def read_metrics_json(path: PathLike, required: tuple[str, ...] = ()
                       ) -> dict[str, Any]:
     """Read ``metrics.json``. Raises ``ValueError`` if it is not valid JSON, not an object, or
-    lacks a ``required`` key (a plate run's by default); ``FileNotFoundError`` if it does not
+    lacks a ``required`` key; ``FileNotFoundError`` if it does not
     exist."""
     path = Path(path)
     try:
@@ -216,16 +196,59 @@ def read_metrics_json(path: PathLike, required: tuple[str, ...] = REQUIRED_METRI
     return data
 
 
-def evaluate_run(run_dir: PathLike, params: MetricsParams, *, meta: Mapping[str, Any]
-                 ) -> dict[str, Any]:
-    """The evaluator of a run folder: score its ``trajectory.csv`` with
-    :func:`~snnctl.metrics.compute_metrics` and write ``metrics.json``.
+# ----------------------------------------------------------------------------------------
+# snapshots of a training
+SNAPSHOTS_DIR = "snapshots"
+"""Sub-folder of a training (entry or run folder) holding one folder per snapshot."""
+SNAPSHOT_RECORD = "snapshot.json"
+"""A snapshot's record: controller, seed, budget, env steps trained, training wall time."""
 
-    Returns the metrics. Raises what :func:`read_trajectory_csv` and ``compute_metrics``
-    raise (e.g. ``ValueError`` for an evaluation window shorter than ``params.nperseg``; the
-    caller may then write :func:`~snnctl.metrics.incomplete_metrics`).
-    """
-    run = Path(run_dir)
-    metrics = compute_metrics(read_trajectory_csv(run / TRAJECTORY_FILE), params, meta=meta)
-    write_metrics_json(run / METRICS_FILE, metrics)
-    return metrics
+@dataclass(frozen=True)
+class Snapshot:
+    """One snapshot of a training (the contents of :data:`SNAPSHOT_RECORD`) and its folder."""
+
+    controller: str
+    seed: int
+    """The training seed."""
+    budget: int
+    """The env steps asked for."""
+    env_steps: int
+    """The env steps trained up to this snapshot, summed over all training plates."""
+    wall_s: float
+    """Training wall time up to this snapshot, s."""
+    path: Path
+    """The snapshot's folder (``checkpoint=`` it)."""
+
+    def record(self) -> dict[str, Any]:
+        return {k: v for k, v in dataclasses.asdict(self).items() if k != "path"}
+
+
+def snapshot_dir(root: Path, budget: int) -> Path:
+    """The folder of the snapshot at ``budget`` of the training in ``root``."""
+    return Path(root) / SNAPSHOTS_DIR / str(int(budget))
+
+
+def write_snapshot_record(folder: Path, *, controller: str, seed: int, budget: int,
+                          env_steps: int, wall_s: float) -> Path:
+    """Write ``folder/snapshot.json`` atomically."""
+    return atomic_write_json(Path(folder) / SNAPSHOT_RECORD, {
+        "controller": controller, "seed": int(seed), "budget": int(budget),
+        "env_steps": int(env_steps), "wall_s": float(wall_s)})
+
+
+def read_snapshot(folder: Path) -> Snapshot | None:
+    """The snapshot in ``folder`` (None: no readable, well-formed record)."""
+    path = Path(folder) / SNAPSHOT_RECORD
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return Snapshot(controller=str(data["controller"]), seed=_int(data["seed"]),
+                        budget=_int(data["budget"]), env_steps=_int(data["env_steps"]),
+                        wall_s=float(data["wall_s"]), path=Path(folder))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _int(v: Any) -> int:
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise TypeError(f"{v!r} is not an integer")
+    return v

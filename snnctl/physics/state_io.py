@@ -21,8 +21,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from snnctl.envs.ball_on_plate import PlateBatch
 from snnctl.physics import decision as dp
+from snnctl.physics.batch import PlateBatch
 from snnctl.physics.observer import ObserverState
 from snnctl.physics.params import PlantParams
 from snnctl.physics.plant import PlantState

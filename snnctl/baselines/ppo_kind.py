@@ -1,0 +1,144 @@
+"""``controller=ppo``: stable-baselines3 PPO as a controller kind.
+
+Built fresh, PPO trains (``ppo.total_timesteps`` env steps on the run's plate, :func:`snnctl.
+baselines.ppo.train_ppo`), or takes the model trained for the same (plant, task, PPO config)
+from ``ppo_cache_dir``; loaded, it reads a PPO run folder's ``ppo_model.zip`` or a model file
+with snnctl's own reader (nothing unpickled). On an episodic plant (CartPole) a PPO run is its
+training: every training step is a trajectory row and the episodes' returns score it
+(:meth:`PPOKind.train_as_run`).
+
+This module is light (the schema and the registry read it at start-up); stable-baselines3
+(about 0.3 s to import) is imported by the methods that train or load a model.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, ClassVar
+
+from snnctl.baselines.ppo_config import MODEL_FILE
+from snnctl.common.io import CheckpointError, atomic_write_bytes, read_user_file
+from snnctl.common.locks import cache_lock
+from snnctl.common.terminal import want_bar
+from snnctl.controllers.base import Controller, ControllerKind
+from snnctl.spec import RunSpec
+
+log = logging.getLogger("snnctl")
+
+CACHE_KEY_CHARS = 16
+"""Hex digits of the SHA-256 of (plant, task, PPO config) in a cached model's file name."""
+
+
+def ppo_cache_path(spec: RunSpec) -> Path | None:
+    """Where the PPO model trained for ``spec``'s (plant, task, ppo config) is cached (None:
+    no ``ppo_cache_dir``)."""
+    if not spec.ppo_cache_dir:
+        return None
+    key = hashlib.sha256(repr((spec.plant, spec.task, spec.ppo)).encode()).hexdigest()
+    return Path(spec.ppo_cache_dir) / f"ppo_{key[:CACHE_KEY_CHARS]}.zip"
+
+
+def model_path(path: str | Path) -> Path:
+    """The model file of a PPO run folder, or ``path`` itself when it is a file."""
+    p = Path(path)
+    if p.is_dir() and not (p / MODEL_FILE).is_file():
+        raise CheckpointError(p, f"no {MODEL_FILE} in this folder (controller=ppo starts "
+                                 f"from a PPO run's folder or model file)")
+    return p / MODEL_FILE if p.is_dir() else p
+
+
+class PPOKind(ControllerKind):
+    """``controller=ppo`` (module docstring)."""
+
+    name: ClassVar[str] = "ppo"
+    learns: ClassVar[bool] = True
+    plants: ClassVar[tuple[str, ...] | None] = ("plate", "cartpole")
+    model_files: ClassVar[bool] = True
+    own_trainer: ClassVar[bool] = True
+
+    def check(self, spec: RunSpec) -> None:
+        super().check(spec)
+        if spec.ppo is None:
+            raise ValueError("controller=ppo needs its ppo config (the ppo group)")
+        if spec.train.steps > 0:
+            raise ValueError(f"train.steps={spec.train.steps}: PPO trains by its own budget, "
+                             f"ppo.total_timesteps")
+
+    def build(self, spec: RunSpec, run_dir: Path | None) -> Controller:
+        """Train PPO on the run's plant into ``run_dir`` (or take the cached model of the same
+        settings, loaded like any model a user hands in before its bytes are copied)."""
+        from snnctl.baselines.ppo import PPOController, train_ppo  # SB3: heavy, deferred
+
+        if run_dir is None:
+            raise ValueError("training PPO needs a run folder")
+        cache = ppo_cache_path(spec)
+        with cache_lock(cache):  # parallel jobs of a sweep: one trains, the others wait for it
+            if cache is not None and cache.is_file():
+                data = read_user_file(cache)
+                ctrl = PPOController.from_model_data(data, cache, config=spec.ppo,
+                                                     plant=spec.plant, decision=spec.task)
+                atomic_write_bytes(Path(run_dir) / MODEL_FILE, data)
+                log.info("PPO: reusing the trained model %s", cache)
+                return ctrl
+            ctrl = train_ppo(spec.plant, spec.task, spec.ppo, run_dir,
+                             progress_bar=want_bar(spec.progress))
+            if cache is not None:
+                atomic_write_bytes(cache, (Path(run_dir) / MODEL_FILE).read_bytes())
+        return ctrl
+
+    def restore(self, spec: RunSpec) -> Controller:
+        """An untrained policy of ``spec.ppo``'s architecture (a checkpoint's weights go in)."""
+        from snnctl.baselines.ppo import PPOController  # SB3: heavy, deferred
+
+        return PPOController.from_config(spec.ppo, plant=spec.plant, decision=spec.task)
+
+    def load_model(self, spec: RunSpec, path: Path) -> Controller:
+        from snnctl.baselines.ppo import PPOController  # SB3: heavy, deferred
+
+        return PPOController.load(model_path(path), config=spec.ppo, plant=spec.plant,
+                                  decision=spec.task)
+
+    def meta(self, controller: Controller) -> dict[str, Any]:
+        """The training its model had (its own record: env steps, wall time; None: a model
+        without snnctl's record)."""
+        training = getattr(controller, "training", None) or {}
+        return {"train_env_steps": training.get("env_steps"),
+                "train_wall_s": training.get("wall_s")}
+
+    def training_key(self, spec: RunSpec, seed: int, budgets: tuple[int, ...]) -> tuple:
+        return (self.name, spec.plant, spec.task, self._config(spec, seed, budgets), budgets)
+
+    def train(self, spec: RunSpec, seed: int, budgets: tuple[int, ...], entry: Path) -> None:
+        """Train from fresh weights up to the largest of ``budgets`` with a snapshot at each
+        (stable-baselines3's trainer, not the closed loop), into ``entry``."""
+        from snnctl.baselines.ppo import train_ppo  # SB3: heavy, deferred
+
+        train_ppo(spec.plant, spec.task, self._config(spec, seed, budgets), entry,
+                  progress_bar=spec.progress == "bar", snapshots=budgets)
+
+    @staticmethod
+    def _config(spec: RunSpec, seed: int, budgets: tuple[int, ...]) -> Any:
+        return spec.ppo.replace(seed=seed, total_timesteps=budgets[-1])
+
+    def runs_as_training(self, episodic: bool) -> bool:
+        return episodic
+
+    def train_as_run(self, spec: RunSpec, on_row: Callable[[dict[str, Any]], None],
+                     max_episodes: int, run_dir: Path) -> dict[str, Any]:
+        """On an episodic plant the run is PPO's training (it learns from its training
+        episodes, as the SNN learns online): every training step of its ``n_envs`` envs goes
+        to ``on_row``; the model is saved into ``run_dir``."""
+        from snnctl.baselines.ppo import save_model  # SB3: heavy, deferred
+        from snnctl.baselines.ppo_cartpole import train_on_cartpole  # SB3, as above
+
+        model, _ = train_on_cartpole(spec.plant, spec.task, spec.ppo, spec.seed, on_row,
+                                     max_episodes)
+        save_model(model, Path(run_dir) / MODEL_FILE, spec.ppo)
+        return {"n_envs": spec.ppo.n_envs}
+
+
+KIND = PPOKind()
+"""The registered kind (:data:`snnctl.controllers.base.CONTROLLERS`)."""

@@ -1,0 +1,43 @@
+"""What every figure of snnctl shares: matplotlib's object API on the Agg canvas (no pyplot,
+no global backend state), fixed sizes and margins, and PNGs written atomically.
+
+Imported only by the modules that draw (matplotlib costs about a second to import)."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from snnctl.common.io import atomic_write_bytes
+
+DPI = 110
+"""Resolution of the PNGs, dots per inch."""
+FIG_SIZE_IN = (7.0, 4.5)
+"""Size of the single-panel figures, inches (width, height)."""
+FIG_SIZE_TWO_IN = (7.0, 6.5)
+"""Size of the two-panel (x over y) figures, inches."""
+MARGINS = {"left": 0.13, "right": 0.97, "bottom": 0.11, "top": 0.92, "hspace": 0.38}
+"""Fixed subplot margins (fractions of the figure): the figures have fixed sizes, and
+``tight_layout`` measures every text's bounding box, which cost most of a run's plotting
+time."""
+
+
+def layout(fig: Figure) -> None:
+    """Apply the fixed :data:`MARGINS`."""
+    fig.subplots_adjust(**MARGINS)
+
+
+def png_bytes(fig: Figure) -> bytes:
+    """``fig`` rendered as a PNG."""
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return buf.getvalue()
+
+
+def save_figure(fig: Figure, path: Path) -> Path:
+    """Write ``fig`` as a PNG to ``path`` atomically; returns the path."""
+    return atomic_write_bytes(path, png_bytes(fig))
