@@ -77,7 +77,7 @@ def decision_latency_us(controller, plant: PlantParams, decision: DecisionParams
         action = controller.predict(obs)
         lat[k] = (time.perf_counter_ns() - t0) / 1000.0
         obs, _, term, _, info = env.step(action)
-        controller.observe(info["axis_reward"], info, term)
+        controller.observe(obs, info["axis_reward"], info, term)
     return latency_stats_us(lat, LATENCY_PERCENTILES)
 
 

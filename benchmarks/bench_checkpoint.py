@@ -81,7 +81,7 @@ def live_loop(run_dir: Path) -> runner._Loop:
     """The runner's loop object over the live controller, env and recorder of ``run_dir``."""
     ck = checkpoint.read_checkpoint(run_dir)
     spec = ck.spec
-    ctrl = runner.make_controller(dataclasses.replace(spec, checkpoint=None), run_dir)
+    ctrl = runner.build_controller(dataclasses.replace(spec, checkpoint=None), run_dir)
     ctrl.load_state_dict(ck.controller)
     env = runner.make_env(spec, run_dir)
     env.reset(seed=spec.seed)

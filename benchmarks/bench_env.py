@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 
 import snnctl  # noqa: F401  (registers the env)
-from snnctl.controllers import RegionPolicyController
+from snnctl.controllers.region_policy import RegionPolicyController
 from snnctl.envs import ENV_ID, BallOnPlateEnv, BallOnPlateVectorEnv
 from snnctl.physics.compiled import kernels_ready, numpy_twins
 

@@ -59,7 +59,7 @@ def measure(steps: int, warmup: int, controller: str, emulator_flags: list[str],
     import torch
 
     torch.set_num_threads(1)
-    from snnctl.controllers import RegionPolicyController
+    from snnctl.controllers.region_policy import RegionPolicyController
     from snnctl.envs import DecisionParams, PlantParams
     from snnctl.hardware import SerialConfig, SerialPlateEnv
 
@@ -87,7 +87,7 @@ def measure(steps: int, warmup: int, controller: str, emulator_flags: list[str],
                 action = ctl.predict(obs)[0]
                 t1 = time.perf_counter()
                 obs, reward, term, trunc, info = env.step(action)
-                ctl.observe(info["axis_reward"][None], info, np.array([term]))
+                ctl.observe(obs[None], info["axis_reward"][None], info, np.array([term]))
                 t2 = time.perf_counter()
                 if k >= warmup:
                     loop.append(t2 - t0)

@@ -123,7 +123,7 @@ def decision_cost_us(ns: int, na: int, batch: int, backend: str, n: int) -> np.n
 def layouts(n: int) -> None:
     """Print the decision cost of every layout of :data:`LAYOUTS` per backend (p50, ratio to
     the paper layout's on the same backend), then the robust task's cost per control step."""
-    from snnctl.cli.app import preset
+    from snnctl.cli.schemas import preset
 
     print(f"\n{'layout':<30} {'backend':>9} {'p50 us':>8} {'p99 us':>8} {'vs paper':>8}")
     for backend, _ in PATHS:
@@ -154,7 +154,7 @@ def record_with(env, steps: int, seed: int = 0):
         a = ctl.predict(obs)
         nxt, _, term, _, info = env.step(a)
         out.append((obs, info["axis_reward"], {"t_s": info["t_s"]}, term))
-        ctl.observe(info["axis_reward"], info, term)
+        ctl.observe(obs, info["axis_reward"], info, term)
         obs = nxt
     return out
 

@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from policy_search import INIT_POS_MIN_M, reset_with_seeds  # noqa: E402
 from snn_learning import _parse_value  # noqa: E402
 
-from snnctl.cli.app import preset  # noqa: E402
+from snnctl.cli.schemas import preset  # noqa: E402
 from snnctl.envs import BallOnPlateVectorEnv  # noqa: E402
 from snnctl.metrics import in_target_mask, time_in_target_frac, time_to_target_s  # noqa: E402
 from snnctl.physics import decision as dp  # noqa: E402

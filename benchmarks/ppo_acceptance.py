@@ -57,7 +57,7 @@ def rollout_in_target(controller, plant: PlantParams, decision: DecisionParams,
     for k in range(steps):
         action = controller.predict(obs)
         obs, _, term, _, info = env.step(action)
-        controller.observe(info["axis_reward"], info, term)
+        controller.observe(obs, info["axis_reward"], info, term)
         dead |= term
         in_target[:, k] = info["in_target"] & ~dead
         pos[:, k] = info["pos_m"]

@@ -32,7 +32,7 @@ EMULATOR_LIFETIME_S = 3600
 
 def soak_one(seed: int, steps: int, faults: list[str], resend_on_discard: bool) -> dict:
     """One run; returns its outcome and link statistics."""
-    from snnctl.controllers import RegionPolicyController
+    from snnctl.controllers.region_policy import RegionPolicyController
     from snnctl.envs import DecisionParams, PlantParams
     from snnctl.hardware import SerialConfig, SerialLinkError, SerialPlateEnv
 

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 
 from snnctl.baselines.classical import LQRController
-from snnctl.cli.app import preset
+from snnctl.cli.schemas import preset
 from snnctl.common.io import atomic_write_json
 from snnctl.controllers.bdm_snn import BDMSNNController
 from snnctl.envs import BallOnPlateVectorEnv
@@ -114,7 +114,7 @@ def run_condition(cond: str, rule: str, seeds: int, steps: int, seed0: int,
         silent += int(ctl.silent_decisions().sum())
         dec_steps += float(ctl.last_decision_steps().mean())
         obs, _, term, trunc, info = env.step(action)
-        ctl.observe(info["axis_reward"], info, term)
+        ctl.observe(obs, info["axis_reward"], info, term)
         inside[k] = in_target_mask(info["pos_m"] - target, ctl.decision.d_target_m)
     wall = time.perf_counter() - t0
     fs = 1.0 / env.params.control_period_s
@@ -151,7 +151,7 @@ def _errors(ctl, env, steps: int, seed: int, learn: bool):
     for k in range(steps):
         obs, _, term, _, info = env.step(ctl.predict(obs))
         if learn:
-            ctl.observe(info["axis_reward"], info, term)
+            ctl.observe(obs, info["axis_reward"], info, term)
         err[k] = info["pos_m"] - target
         falls += term
     return err, falls

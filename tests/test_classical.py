@@ -19,7 +19,8 @@ from snnctl.baselines.classical import (
     lqr_weights,
     pd_gains,
 )
-from snnctl.controllers.base import Controller, RegionPolicyController
+from snnctl.controllers.base import Controller
+from snnctl.controllers.region_policy import RegionPolicyController
 from snnctl.envs import BallOnPlateVectorEnv, DecisionParams, PlantParams
 
 DEFAULT = PlantParams()
@@ -45,7 +46,7 @@ def rollout(controller, plant, steps, init_pos_m, seed=0):
     for _ in range(steps):
         action = controller.predict(obs)
         obs, _, term, _, info = env.step(action)
-        controller.observe(info["axis_reward"], info, term)
+        controller.observe(obs, info["axis_reward"], info, term)
         failed |= term
         out["in_target"].append(info["in_target"] & ~failed)
         out["pos_m"].append(info["pos_m"])

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from snnctl.metrics import REQUIRED_METRIC_KEYS
-from snnctl.runfiles import TRAJECTORY_COLUMNS, read_trajectory_csv
+from snnctl.plants.plate import TRAJECTORY_COLUMNS
+from snnctl.runfiles import read_trajectory_csv
 
 SHORT = ["steps=1100", "progress=none", "checkpoint_every=500"]
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "PYTHONUNBUFFERED": "1"}
@@ -132,7 +133,7 @@ def compose(overrides):
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
-    from snnctl.cli.app import CONF_DIR, build_spec, register_schemas
+    from snnctl.cli.schemas import CONF_DIR, build_spec, register_schemas
 
     register_schemas()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
@@ -234,7 +235,7 @@ def test_sweep_2x2_writes_four_complete_folders(tmp_path, launcher):
 
 
 def test_preset_of_a_controller_is_its_config_dataclass_with_the_files_values():
-    from snnctl.cli.app import preset
+    from snnctl.cli.schemas import preset
     from snnctl.snn import BDMSNNConfig
 
     cfg = preset("controller", "bdm_snn_cartpole")

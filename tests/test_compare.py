@@ -17,11 +17,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from snnctl.controllers import RegionPolicyController
+from snnctl.controllers.region_policy import RegionPolicyController
 from snnctl.envs import BallOnPlateEnv
 from snnctl.experiments.compare import GroupSummary, Stat, main, mean_ci, read_overrides, verdict
-from snnctl.experiments.plots import FIGURE_FILES, plot_run
 from snnctl.metrics import MetricsParams, compute_metrics, incomplete_metrics
+from snnctl.plants.plate_figures import FIGURE_FILES, plot_run
 from snnctl.runfiles import (
     TRAJECTORY_COLUMNS,
     evaluate_run,
@@ -52,7 +52,7 @@ def simulate(seed: int, turbulence_hz: float, steps: int) -> dict[str, np.ndarra
         action = ctrl.predict(obs)[0]
         decision_us = (time.perf_counter_ns() - t0) / 1e3
         obs, _, terminated, _, info = env.step(action)
-        ctrl.observe(info["axis_reward"][None], info, np.array([terminated]))
+        ctrl.observe(obs[None], info["axis_reward"][None], info, np.array([terminated]))
         values = dict(
             step=step, t_s=info["t_s"], x_m=obs[0], y_m=obs[1], true_x_m=info["pos_m"][0],
             true_y_m=info["pos_m"][1], vx_m_s=obs[2], vy_m_s=obs[3],

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import snnctl  # noqa: F401  (registers the env)
-from snnctl.controllers import RegionPolicyController
+from snnctl.controllers.region_policy import RegionPolicyController
 from snnctl.envs import ENV_ID, BallOnPlateEnv, BallOnPlateVectorEnv
 
 TURBULENT = dict(turbulence_rate_hz=2.0, turbulence_std_m_s=0.05, vibration_amp_rad=0.001)

@@ -172,7 +172,7 @@ def test_a_failed_or_interrupted_run_is_missing_never_zero(sweeps, tmp_path):
         if job.is_dir() and job.name != "report":
             shutil.copytree(job, root / job.name)
     good = next(p for p in root.iterdir() if p.name.startswith("ppo_turbulent"))
-    from snnctl.cli.app import preset
+    from snnctl.cli.schemas import preset
     from snnctl.snn.config import BDMSNNConfig
     from snnctl.spec import RunSpec, TrainingSpec
 

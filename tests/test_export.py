@@ -31,7 +31,7 @@ import torch
 from snntorch.import_nir import _nir_to_snntorch_module
 
 from snnctl import __version__
-from snnctl.cli.app import preset
+from snnctl.cli.schemas import preset
 from snnctl.experiments import export
 from snnctl.metrics import MetricsParams
 from snnctl.physics import decision as dp

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from snnctl.snn.lif import LIF, LIFParams, LIFState, lif_closed_form, lif_init, lif_step
+from snnctl.snn.lif import LIFParams, LIFState, lif_closed_form, lif_init, lif_step
 
 
 def _run(params, current, steps, v0=0.0):
@@ -61,15 +61,6 @@ def test_floor_and_batch_shape():
     st = lif_init((3, 4), p)
     st, s = lif_step(st, torch.full((3, 4), -5.0), p)
     assert st.v.shape == (3, 4) and torch.all(st.v == 0.0) and not s.any()
-
-
-def test_module_reset_clears_membranes():
-    lif = LIF(LIFParams(threshold=10.0))
-    for _ in range(5):
-        out = lif(torch.ones(2, 3))
-    assert out.dtype == torch.float32 and torch.all(lif.v > 0)
-    lif.reset_state()
-    assert torch.all(lif.v == 0.0)
 
 
 @pytest.mark.parametrize("bad", [dict(leak_rate_per_step=-1.0), dict(dt_steps=0.0),

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from test_runner import _Interrupter
 
-from snnctl.cli.app import preset
+from snnctl.cli.schemas import preset
 from snnctl.envs import BallOnPlateVectorEnv, DecisionParams, PlantParams
-from snnctl.plants import episode_ends
-from snnctl.runfiles import CARTPOLE_COLUMNS, read_trajectory_csv
+from snnctl.plants.cartpole import COLUMNS as CARTPOLE_COLUMNS
+from snnctl.plants.cartpole import episode_ends
+from snnctl.runfiles import read_trajectory_csv
 from snnctl.runs import session as runner
 from snnctl.snn import BDMSNNConfig
 from snnctl.tasks.cartpole import DEG, CartPoleParams, CartPoleTask, boxes, solved_at_episode

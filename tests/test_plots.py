@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 
 from snnctl.experiments.compare import main as compare_main
-from snnctl.experiments.plots import figure_psd, plot_run, psd_for_plot
 from snnctl.metrics import MetricsParams, compute_metrics, welch_psd
-from snnctl.runfiles import TRAJECTORY_COLUMNS, write_metrics_json, write_trajectory_csv
+from snnctl.plants.plate import TRAJECTORY_COLUMNS
+from snnctl.plants.plate_figures import figure_psd, plot_run, psd_for_plot
+from snnctl.runfiles import write_metrics_json, write_trajectory_csv
 
 N = 600
 PARAMS = MetricsParams(nperseg=256)
@@ -88,7 +89,7 @@ def test_the_plot_worker_draws_the_same_figures_as_the_process(tmp_path):
 
     by_worker = _plate_run_folder(tmp_path, "worker")
     here = _plate_run_folder(tmp_path, "here")
-    from snnctl.experiments.plots import FIGURE_FILES
+    from snnctl.plants.plate_figures import FIGURE_FILES
 
     worker = PlotWorker()
     proc = worker._proc

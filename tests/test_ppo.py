@@ -158,7 +158,7 @@ def test_ppo_controller_runs_closed_loop_like_the_others(trained):
         for _ in range(100):
             a = controller.predict(obs)
             obs, _, term, _, info = env.step(a)
-            controller.observe(info["axis_reward"], info, term)
+            controller.observe(obs, info["axis_reward"], info, term)
             run.append(a)
         actions.append(np.stack(run))
     assert actions[0].shape == (100, 3, 2) and np.all(np.abs(actions[0]) <= 1.0)

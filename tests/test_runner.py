@@ -8,12 +8,14 @@ import signal
 
 import numpy as np
 import pytest
+from conftest import register_snn_wrapper
 
 from snnctl.envs import DecisionParams, PlantParams
 from snnctl.metrics import MetricsParams, compute_metrics
 from snnctl.runfiles import read_trajectory_csv
 from snnctl.runs import checkpoint
 from snnctl.runs import session as runner
+from snnctl.snn.config import BDMSNNConfig
 
 METRICS = MetricsParams(nperseg=128)
 PLANT = PlantParams(turbulence_rate_hz=1.0)
@@ -38,8 +40,8 @@ class _Interrupter:
             signal.raise_signal(signal.SIGINT)
         return self.inner.predict(obs)
 
-    def observe(self, axis_reward, info, terminated):
-        self.inner.observe(axis_reward, info, terminated)
+    def observe(self, obs_next, axis_reward, info, terminated):
+        self.inner.observe(obs_next, axis_reward, info, terminated)
 
     def state_dict(self):
         return self.inner.state_dict()
@@ -51,17 +53,14 @@ class _Interrupter:
         return self.inner.weights()
 
 
-def _snn(spec, run_dir):
-    from snnctl.controllers.bdm_snn import BDMSNNController
-    from snnctl.snn.config import BDMSNNConfig
-
-    return _Interrupter(BDMSNNController(spec.plant, spec.task, BDMSNNConfig(), seed=spec.seed),
-                        at=333)
+def _snn(controller, spec):
+    return _Interrupter(controller, at=333)
 
 
 def spec(**changes) -> runner.RunSpec:
     base = runner.RunSpec(mode="sim", seed=4, steps=800, plant=PLANT, task=DecisionParams(),
-                          controller="interrupting", metrics=METRICS, checkpoint_every=100,
+                          controller="interrupting", controller_config=BDMSNNConfig(),
+                          metrics=METRICS, checkpoint_every=100,
                           progress="none", plots=False, tb_every=0, tb_scalar_every=0)
     return dataclasses.replace(base, **changes)
 
@@ -69,7 +68,7 @@ def spec(**changes) -> runner.RunSpec:
 @pytest.mark.parametrize("episode_steps", [0, 150])
 def test_sigint_then_resume_equals_uninterrupted_run(tmp_path, episode_steps):
     """Also with short episodes: the cut (step 333) falls inside the third 150-step one."""
-    runner.register_controller("interrupting", _snn)
+    register_snn_wrapper("interrupting", _snn)
     _Interrupter.fired = False
     with pytest.raises(runner.RunInterrupted) as info:
         runner.run(spec(episode_steps=episode_steps), tmp_path / "cut")
@@ -163,7 +162,7 @@ def test_every_controller_goes_through_the_same_runner_and_files(tmp_path, contr
     """mode=ppo trains (a tiny budget here) then evaluates; every controller's run folder has
     the same files and metric keys."""
     from snnctl.metrics import REQUIRED_METRIC_KEYS
-    from snnctl.runfiles import TRAJECTORY_COLUMNS
+    from snnctl.plants.plate import TRAJECTORY_COLUMNS
 
     cfg, ppo, mode = None, None, "sim"
     if controller == "ppo":

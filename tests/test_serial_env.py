@@ -12,15 +12,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import register_kind, restored
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from snnctl import protocol as pr
-from snnctl.controllers import RegionPolicyController
+from snnctl.controllers.region_policy import RegionPolicyController
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
 from snnctl.hardware import RigCalibration, SerialConfig, SerialLinkError, SerialPlateEnv
 from snnctl.hardware.emulator import EmulatorConfig, InProcessPort, PlateEmulator
 from snnctl.hardware.serial_env import PlateFaultError
+from snnctl.plants.plate import SERIAL_RECORD_FILE
 
 PLANT = PlantParams()
 DEC = DecisionParams()
@@ -489,7 +491,7 @@ HOST_SCRIPT = textwrap.dedent("""
     signal.signal(signal.SIGINT, signal.default_int_handler)
     import numpy as np
     from snnctl.envs import PlantParams, DecisionParams
-    from snnctl.controllers import RegionPolicyController
+    from snnctl.controllers.region_policy import RegionPolicyController
     from snnctl.hardware import SerialConfig, SerialPlateEnv
     plant, dec = PlantParams(), DecisionParams()
     ctl = RegionPolicyController(plant, dec)
@@ -646,14 +648,13 @@ def test_pty_sim_trained_snn_brings_the_emulated_ball_into_the_target(tmp_path):
     episode_steps = 0
     for _ in range(10_000):
         obs, r, term, trunc, info = sim.step(trained.predict(obs)[0])
-        trained.observe(info["axis_reward"][None], info, np.array([term]))
+        trained.observe(obs[None], info["axis_reward"][None], info, np.array([term]))
         episode_steps += 1
         if term or trunc or episode_steps == 250:
             obs, info = sim.reset()
             trained.reset(1)
             episode_steps = 0
-    trained.save(tmp_path / "snn.pt")
-    ctl = BDMSNNController.load(tmp_path / "snn.pt")
+    ctl = restored(trained)
     before = {k: v.copy() for k, v in ctl.weights().items()}
     np.testing.assert_array_equal(before["StrD1"], trained.weights()["StrD1"])
     limit = 0.012
@@ -666,7 +667,7 @@ def test_pty_sim_trained_snn_brings_the_emulated_ball_into_the_target(tmp_path):
             steps, entered = 0, False
             for _ in range(1000):
                 obs, r, term, trunc, info = env.step(ctl.predict(obs)[0])
-                ctl.observe(info["axis_reward"][None], info, np.array([term]))
+                ctl.observe(obs[None], info["axis_reward"][None], info, np.array([term]))
                 steps += 1
                 entered |= bool(info["in_target"])
                 if term:
@@ -789,8 +790,8 @@ def test_pty_silent_plate_through_the_runner_is_detected_in_time_and_keeps_every
             decided_at.append(time.monotonic())
             return super().predict(obs)
 
-    runner.register_controller("timed_region", lambda spec, run_dir: Timed(spec.plant,
-                                                                            spec.task))
+    register_kind("timed_region", lambda spec: Timed(spec.plant, spec.task),
+                  plants=("plate",))
     last_frame = 300
     with Emulator(tmp_path, "--stall-after", str(last_frame), "--stall-s", "30") as emu:
         serial = SerialConfig(url=emu.path)
@@ -806,7 +807,7 @@ def test_pty_silent_plate_through_the_runner_is_detected_in_time_and_keeps_every
     assert serial.link_timeout_s <= latency_s <= serial.link_timeout_s + 0.1
     traj = read_trajectory_csv(run_dir / "trajectory.csv")
     np.testing.assert_array_equal(traj["step"], np.arange(last_frame - 1))
-    record = json.loads((run_dir / runner.SERIAL_RECORD_FILE).read_text())
+    record = json.loads((run_dir / SERIAL_RECORD_FILE).read_text())
     assert record["steps"]["ack"] == list(range(last_frame))  # reset + every answered step
     np.testing.assert_allclose(record["steps"]["x_m"][1:], traj["true_x_m"])
     metrics = json.loads((run_dir / "metrics.json").read_text())

@@ -14,13 +14,14 @@ import pytest
 import torch
 from torch import nn
 
-from snnctl.controllers.base import as_batch
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
 from snnctl.experiments import sim2real as s2r
 from snnctl.hardware import SerialConfig, SerialPlateEnv
 from snnctl.physics import decision as dp
-from snnctl.snn.lif import LIF, LIFParams
+from snnctl.snn.lif import LIFParams, lif_init, lif_step
 from snnctl.snn.projections import EXCITATORY, INHIBITORY, Projection, make_mask
+from snnctl.controllers.base import CONTROLLERS, ControllerKind
+from snnctl.tasks.plate import as_batch
 
 PLANT = PlantParams()
 DEC = DecisionParams()
@@ -35,6 +36,7 @@ class TinySNN:
     STEPS = 20
     W_CHOSEN, W_OTHER, W_FF, W_LAT = 0.6, 0.35, 0.15, 0.5
     LEARNING_RATE = 0.01
+    LIF = LIFParams(threshold=1.0, leak_rate_per_step=0.1)
 
     def __init__(self, plant=PLANT, decision=DEC):
         ns, na = decision.n_states, dp.N_ACTIONS
@@ -48,9 +50,9 @@ class TinySNN:
         self.network.ff_inh = Projection(mask, INHIBITORY, self.W_FF)
         self.network.lateral = Projection(make_mask("all_but_self", na, na, na), INHIBITORY,
                                           self.W_LAT)
-        self.network.pm = LIF(LIFParams(threshold=1.0, leak_rate_per_step=0.1))
         self.learn = True
         self._last = None
+        self._rates = None
 
     def reset(self, batch=1, seed=None):
         self._last = None
@@ -61,20 +63,25 @@ class TinySNN:
         flat = torch.as_tensor(state.reshape(-1))
         x = nn.functional.one_hot(flat, self.decision.n_states).to(torch.float32)
         net = self.network
-        net.pm.reset_state()
+        lif = lif_init((x.shape[0], dp.N_ACTIONS), self.LIF)
         spikes = torch.zeros(x.shape[0], dp.N_ACTIONS)
         counts = torch.zeros_like(spikes)
         with torch.no_grad():
-            feed = net.drive(x) + net.ff_inh(x)
+            feed = x @ net.drive.effective() + x @ net.ff_inh.effective()
             for _ in range(self.STEPS):
-                spikes = net.pm(feed + net.lateral(spikes))
+                lif, fired = lif_step(lif, feed + spikes @ net.lateral.effective(), self.LIF)
+                spikes = fired.to(torch.float32)
                 counts += spikes
         action = counts.argmax(dim=1).numpy().reshape(state.shape)
         self._last = (state, action)
+        self._rates = (counts / self.STEPS).numpy()
         tilt = dp.decode_action(action, state, self.decision)
         return np.clip(tilt / self.plant.max_tilt_rad, -1.0, 1.0)
 
-    def observe(self, axis_reward, info, terminated):
+    def pm_rates(self):
+        return self._rates
+
+    def observe(self, obs_next, axis_reward, info, terminated):
         if not self.learn or self._last is None:
             return
         state, action = self._last
@@ -87,6 +94,23 @@ class TinySNN:
 
     def load_state_dict(self, state):
         self.network.load_state_dict(state["network"])
+
+
+class TinyKind(ControllerKind):
+    name = "tiny_snn"
+
+    def build(self, spec, run_dir):
+        return TinySNN(spec.plant, spec.task)
+
+    def is_learning(self, controller):
+        return controller.learn
+
+    def set_learning(self, controller, flag):
+        controller.learn = bool(flag)
+
+
+CONTROLLERS.unregister(TinyKind.name)
+CONTROLLERS.register(TinyKind.name, TinyKind())
 
 
 CONFIG = s2r.Sim2RealConfig(reference_decisions=200, candidate_decisions=60, rounds=3)
@@ -206,8 +230,9 @@ def test_interface_with_the_bdm_snn_controller():
     scaler.apply(1.0, 1.0)
     for p, w in zip(scaler.projections, before):
         torch.testing.assert_close(p.weight, w)
-    s2r.set_learning(ctl, False)
-    assert s2r.get_learning(ctl) is False
+    kind = CONTROLLERS.get("bdm_snn")
+    kind.set_learning(ctl, False)
+    assert kind.is_learning(ctl) is False
 
 
 ROBUST_GAP = ("--plant rolling_resistance=0.0 --plant viscous_friction=0.15 "
@@ -222,7 +247,7 @@ def test_the_robust_snn_trained_in_simulation_holds_an_emulated_plate_nobody_tun
     """task=robust trained in simulation (the recipe of +experiment=train_robust, shortened),
     moved by ``python -m snnctl.experiments.sim2real`` to the emulator over a pty: calibrated,
     then 1500 lock-step steps with R-STDP on; the last half in the target >= 80 %."""
-    from snnctl.cli.app import preset
+    from snnctl.cli.schemas import preset
     from snnctl.runs import session as runner
     from snnctl.snn import BDMSNNConfig
 
@@ -232,7 +257,7 @@ def test_the_robust_snn_trained_in_simulation_holds_an_emulated_plate_nobody_tun
                           tb_scalar_every=0, progress="none", plots=False)
     runner.run(spec, tmp_path / "train")
     out = tmp_path / "s2r"
-    proc = subprocess.run([sys.executable, "-m", "snnctl.experiments.sim2real", "--checkpoint",
+    proc = subprocess.run([sys.executable, "-m", "snnctl.cli.sim2real", "--checkpoint",
                            str(tmp_path / "train"), "--seed", "5", "--run-dir", str(out),
                            "--steps", "1500", "--emulate", ROBUST_GAP],
                           capture_output=True, text=True, timeout=600)

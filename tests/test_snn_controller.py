@@ -4,7 +4,7 @@ import copy
 
 import numpy as np
 import pytest
-from conftest import drive
+from conftest import drive, restored
 
 from snnctl.controllers.base import Controller
 from snnctl.controllers.bdm_snn import BDMSNNController
@@ -30,7 +30,7 @@ def test_implements_the_protocol_and_decodes_per_region():
     state = c.states(obs)
     mags = np.abs(dp.decode_action(np.zeros_like(state), state, c.decision))
     assert np.allclose(np.abs(a), mags / c.plant.max_tilt_rad)
-    c.observe(np.ones((3, 2)), {"t_s": np.full(3, 0.02)}, np.zeros(3, bool))
+    c.observe(obs, np.ones((3, 2)), {"t_s": np.full(3, 0.02)}, np.zeros(3, bool))
     assert c.last_decision_steps().shape == (3, 2)
     assert np.all(c.last_decision_steps() >= 1)
 
@@ -48,7 +48,7 @@ def test_diagnostics_shapes():
     assert set(w) == {"StrD1", "StrD2"} and w["StrD1"].shape == (2, 2, 9, 2)
     assert c.last_raster() == {}                        # not recorded by default
     c.record_raster = True
-    c.observe(np.zeros((2, 2)), {"t_s": np.full(2, 0.02)}, np.zeros(2, bool))
+    c.observe(np.zeros((2, 4)), np.zeros((2, 2)), {"t_s": np.full(2, 0.02)}, np.zeros(2, bool))
     c.predict(np.zeros((2, 4)))
     r = c.last_raster()
     assert set(r) == {"DLPFC", "StrD1", "StrD2", "STN", "GPe", "GPi", "Th", "PM"}
@@ -63,10 +63,10 @@ def test_learning_comes_from_the_reward_and_reset_steps_teach_nothing():
     obs = np.array([[0.07, 0.07, 0.0, 0.0]])
     w0 = c.weights()["StrD1"].copy()
     c.predict(obs)
-    c.observe(np.array([[-1.0, -1.0]]), {"t_s": np.array([0.0])}, np.array([False]))
+    c.observe(obs, np.array([[-1.0, -1.0]]), {"t_s": np.array([0.0])}, np.array([False]))
     c.predict(obs)                      # the TD error of a reward is settled at the next decision
     assert np.array_equal(c.weights()["StrD1"], w0)     # t_s = 0: an autoreset observation
-    c.observe(np.array([[-1.0, -1.0]]), {"t_s": np.array([0.02])}, np.array([False]))
+    c.observe(obs, np.array([[-1.0, -1.0]]), {"t_s": np.array([0.02])}, np.array([False]))
     c.predict(obs)
     assert not np.array_equal(c.weights()["StrD1"], w0)
 
@@ -77,15 +77,14 @@ def test_save_load_mid_run_continues_bit_for_bit(tmp_path):
     c.reset(3)
     obs, _ = env.reset(seed=3)
     obs, _ = drive(c, env, obs, 40)
-    path = c.save(tmp_path / "ckpt.pt")
+    copy_ = restored(c)
     env_copy = copy.deepcopy(env)
     _, acts_a = drive(c, env, obs, 40)
-    restored = BDMSNNController.load(path)
-    _, acts_b = drive(restored, env_copy, obs, 40)
+    _, acts_b = drive(copy_, env_copy, obs, 40)
     assert np.array_equal(acts_a, acts_b)
     for k in ("StrD1", "StrD2"):
-        assert np.array_equal(c.weights()[k], restored.weights()[k])
-    assert restored.config == c.config
+        assert np.array_equal(c.weights()[k], copy_.weights()[k])
+    assert copy_.config == c.config
 
 
 def test_same_seed_same_run():
@@ -120,7 +119,8 @@ def test_closed_loop_reaches_the_target():
             break
         a = c.predict(obs[None])[0]
         obs, _, term, trunc, info = env.step(a)
-        c.observe(info["axis_reward"][None], {"t_s": np.array([info["t_s"]])}, np.array([term]))
+        c.observe(obs[None], info["axis_reward"][None], {"t_s": np.array([info["t_s"]])},
+                  np.array([term]))
         inside.append(bool(info["in_target"]))
         t.append(float(info["t_s"]))
         if term:
@@ -135,7 +135,7 @@ def test_tensorboard_raster_is_the_latest_decision_though_few_are_recorded(task,
     """The run logger has the controller record spikes only on the steps just before a raster
     is logged (the controller's decision period), and the raster it logs is the one that
     recording every decision would give."""
-    from snnctl.cli.app import preset
+    from snnctl.cli.schemas import preset
     from snnctl.runs.tensorboard import RunLogger
     from snnctl.spec import RunSpec
 
@@ -156,7 +156,7 @@ def test_tensorboard_raster_is_the_latest_decision_though_few_are_recorded(task,
         np.testing.assert_array_equal(a, lazy.predict(obs))
         obs, r, term, _, info = env.step(a)
         for c in (every, lazy):
-            c.observe(info["axis_reward"], info, term)
+            c.observe(obs, info["axis_reward"], info, term)
         log.log_step(step, {"decision_us": 0.0}, {}, lazy)
         if step % spec.tb_every == 0:
             want, got = every.last_raster(), lazy.last_raster()

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import drive
+from conftest import drive, restored
 
-from snnctl.cli.app import preset
+from snnctl.cli.schemas import preset
 from snnctl.controllers.bdm_snn import BDMSNNController
 from snnctl.envs import BallOnPlateEnv, BallOnPlateVectorEnv, PlantParams
 from snnctl.metrics import time_to_target_s
@@ -132,7 +132,7 @@ def test_a_decision_holds_its_action_and_its_rewards_sum_with_the_discount():
     acts = []
     for r in rewards:
         acts.append(c.predict(obs))
-        c.observe(r, info, np.array([False]))
+        c.observe(obs, r, info, np.array([False]))
     assert all(np.array_equal(a, acts[0]) for a in acts)        # held for 3 steps
     assert float(c.network.visits.sum()) == 2                   # one decision per network
     c.predict(obs)                                              # the hold ends: delivered
@@ -149,7 +149,7 @@ def test_semi_mdp_credit_discounts_the_next_value_by_gamma_to_the_hold():
     c.rule.baseline.fill_(0.25)
     for _ in range(3):
         c.predict(obs)
-        c.observe(np.array([[1.0, 1.0]]), {"t_s": np.array([0.02])}, np.array([False]))
+        c.observe(obs, np.array([[1.0, 1.0]]), {"t_s": np.array([0.02])}, np.array([False]))
     c.predict(obs)                                   # settles with V(s') = 0.25 at gamma^3
     R = 1 + g + g * g
     td = (1 - g) * R + g ** 3 * 0.25 - 0.25
@@ -164,10 +164,10 @@ def test_state_dict_in_the_middle_of_a_hold_continues_bit_for_bit(tmp_path):
     c.reset(2)
     obs, _ = env.reset(seed=5)
     obs, _ = drive(c, env, obs, 40)                 # 40 = 13 holds and one step
-    path = c.save(tmp_path / "c.pt")
+    copy_ = restored(c)
     env2 = copy.deepcopy(env)
     _, a = drive(c, env, obs, 30)
-    _, b = drive(BDMSNNController.load(path), env2, obs, 30)
+    _, b = drive(copy_, env2, obs, 30)
     assert np.array_equal(a, b)
 
 
@@ -181,7 +181,8 @@ def test_the_robust_task_online_from_fresh_weights_reaches_the_target_under_turb
         if k % 100 == 0 and k and time_to_target_s(np.array(inside), np.array(t), 1.0, 50.0):
             break
         obs, _, term, trunc, info = env.step(c.predict(obs[None])[0])
-        c.observe(info["axis_reward"][None], {"t_s": np.array([info["t_s"]])}, np.array([term]))
+        c.observe(obs[None], info["axis_reward"][None], {"t_s": np.array([info["t_s"]])},
+                  np.array([term]))
         inside.append(bool(info["in_target"]))
         t.append(k * env.params.control_period_s)
         if term:

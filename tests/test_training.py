@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import register_snn_wrapper
 
 from snnctl.envs import DecisionParams, PlantParams
 from snnctl.experiments import training
 from snnctl.metrics import MetricsParams
 from snnctl.runs import checkpoint
-from snnctl.runs import session as runner
 from snnctl.snn.config import BDMSNNConfig
 from snnctl.spec import RunSpec, TrainingSpec
 
@@ -64,7 +64,7 @@ def test_snn_snapshot_is_the_controller_of_a_training_of_that_budget(tmp_path):
     assert [s.env_steps for s in done.snapshots] == list(BUDGETS)
     assert 0 < done.snapshots[0].wall_s < done.snapshots[1].wall_s
     # a plain run of 300 steps in 100-step episodes, seed 5, learning on: the same weights
-    runner.run(spec(seed=5, episode_steps=100), tmp_path / "plain")
+    training.run_with_training(spec(seed=5, episode_steps=100), tmp_path / "plain")
     assert_same_controller(done.snapshot(300).path, tmp_path / "plain")
     record = json.loads((done.entry / training.TRAINING_RECORD).read_text())
     assert record["env_steps"] == 600 and record["budgets"] == list(BUDGETS)
@@ -73,12 +73,12 @@ def test_snn_snapshot_is_the_controller_of_a_training_of_that_budget(tmp_path):
 def test_training_phase_trains_once_and_the_metrics_state_it(tmp_path, caplog):
     phase = TrainingSpec(steps=300, episode_steps=100, seed=5, cache_dir=str(tmp_path / "c"))
     caplog.set_level("INFO", logger="snnctl")
-    first = runner.run(spec(train=phase, seed=1), tmp_path / "a")
+    first = training.run_with_training(spec(train=phase, seed=1), tmp_path / "a")
     entries = [p for p in (tmp_path / "c").iterdir() if p.is_dir()]
     assert len(entries) == 1
     stamp = (entries[0] / training.TRAINING_RECORD).stat().st_mtime_ns
     caplog.clear()
-    second = runner.run(spec(train=phase, seed=2), tmp_path / "b")
+    second = training.run_with_training(spec(train=phase, seed=2), tmp_path / "b")
     assert "reusing" in caplog.text
     assert (entries[0] / training.TRAINING_RECORD).stat().st_mtime_ns == stamp
     assert first["train_env_steps"] == second["train_env_steps"] == 300
@@ -87,9 +87,9 @@ def test_training_phase_trains_once_and_the_metrics_state_it(tmp_path, caplog):
     ck = checkpoint.read_checkpoint(tmp_path / "a")
     assert Path(ck.spec.checkpoint) == training.snapshot_dir(entries[0], 300)
     # another training seed is another entry; a controller without training states 0
-    runner.run(spec(train=dataclasses.replace(phase, seed=6)), tmp_path / "c2")
+    training.run_with_training(spec(train=dataclasses.replace(phase, seed=6)), tmp_path / "c2")
     assert len([p for p in (tmp_path / "c").iterdir() if p.is_dir()]) == 2
-    fresh = runner.run(spec(), tmp_path / "fresh")
+    fresh = training.run_with_training(spec(), tmp_path / "fresh")
     assert fresh["train_env_steps"] == 0 and fresh["train_wall_s"] == 0.0
 
 
@@ -114,8 +114,8 @@ class _Stopper:
             signal.raise_signal(signal.SIGINT)
         return self.inner.predict(obs)
 
-    def observe(self, axis_reward, info, terminated):
-        self.inner.observe(axis_reward, info, terminated)
+    def observe(self, obs_next, axis_reward, info, terminated):
+        self.inner.observe(obs_next, axis_reward, info, terminated)
 
     def state_dict(self):
         return self.inner.state_dict()
@@ -125,19 +125,16 @@ class _Stopper:
 
 
 def _stopping(error: bool):
-    def factory(s, run_dir):
-        from snnctl.controllers.bdm_snn import BDMSNNController
-
-        return _Stopper(BDMSNNController(s.plant, s.task, s.controller_config, seed=s.seed),
-                        at=450, error=error)
-    return factory
+    def wrap(controller, spec):
+        return _Stopper(controller, at=450, error=error)
+    return wrap
 
 
 @pytest.fixture
 def stopping_snn():
     """controller=bdm_snn_stop: the BDM-SNN, stopped once at its 450th decision."""
     _Stopper.armed = True
-    yield lambda error: runner.register_controller("bdm_snn_stop", _stopping(error))
+    yield lambda error: register_snn_wrapper("bdm_snn_stop", _stopping(error))
     _Stopper.armed = False
 
 
@@ -162,7 +159,7 @@ def test_a_failed_training_records_nothing_and_the_run_writes_no_metrics(tmp_pat
     stopping_snn(True)
     phase = TrainingSpec(steps=600, episode_steps=100, cache_dir=str(tmp_path / "c"))
     with pytest.raises(RuntimeError, match="broke"):
-        runner.run(spec(controller="bdm_snn_stop", train=phase), tmp_path / "run")
+        training.run_with_training(spec(controller="bdm_snn_stop", train=phase), tmp_path / "run")
     assert not (tmp_path / "run" / "metrics.json").exists()
     entry = next(p for p in (tmp_path / "c").iterdir() if p.is_dir())
     assert not (entry / training.TRAINING_RECORD).exists()
@@ -187,8 +184,9 @@ def test_ppo_snapshot_is_the_model_of_a_training_with_that_budget(tmp_path):
     for k in a:
         assert torch.equal(a[k], b[k]), k
     # an evaluation from the snapshot states the training it had
-    m = runner.run(spec(controller="ppo", ppo=config, checkpoint=str(done.snapshot(1000).path)),
-                   tmp_path / "eval")
+    m = training.run_with_training(spec(controller="ppo", ppo=config,
+                                        checkpoint=str(done.snapshot(1000).path)),
+                                   tmp_path / "eval")
     assert m["train_env_steps"] == 1024 and m["train_wall_s"] == done.snapshot(1000).wall_s
 
 
@@ -210,7 +208,7 @@ def test_bad_training_settings_are_refused_with_the_value():
 
 
 def test_snapshot_steps_write_loadable_snapshots(tmp_path):
-    runner.run(spec(snapshot_steps=(100, 300)), tmp_path / "run")
+    training.run_with_training(spec(snapshot_steps=(100, 300)), tmp_path / "run")
     snap = training.read_snapshot(training.snapshot_dir(tmp_path / "run", 100))
     assert snap is not None and snap.env_steps == 100 and snap.seed == 11
     ck = checkpoint.read_checkpoint(snap.path)

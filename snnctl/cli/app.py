@@ -40,7 +40,7 @@ from snnctl.cli.schemas import (
 )
 from snnctl.experiments.compare import compare
 from snnctl.experiments.curves import LearningCurveSpec, run_learning_curve
-from snnctl.experiments.training import TrainingInterrupted, with_training
+from snnctl.experiments.training import TrainingInterrupted, run_with_training
 from snnctl.hardware.link import SerialLinkError
 from snnctl.runs import session
 from snnctl.runs.checkpoint import checkpoint_path
@@ -62,7 +62,7 @@ def _job(cfg: Any) -> int:
             return _learning_curve_job(cfg, hydra_cfg, run_dir)
         else:
             spec = build_spec(cfg, OmegaConf.to_yaml(cfg))
-            metrics = session.run(with_training(spec, run_dir), run_dir)
+            metrics = run_with_training(spec, run_dir)
     except (session.RunInterrupted, TrainingInterrupted) as exc:
         print(f"snnctl: {exc}", file=sys.stderr)
         return exc.exit_code

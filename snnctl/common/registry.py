@@ -49,6 +49,11 @@ class Registry(Generic[T]):
         else:
             self._kinds[name] = kind
 
+    def unregister(self, name: str) -> None:
+        """Forget ``name`` (a test's stand-in kind, say); unknown names are ignored."""
+        self._kinds.pop(name, None)
+        self._entry_points.pop(name, None)
+
     def get(self, name: str) -> T:
         """The kind registered as ``name`` (imported on first use); ``ValueError`` naming the
         allowed names for an unknown one."""

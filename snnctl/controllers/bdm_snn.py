@@ -29,10 +29,11 @@ import torch
 from snnctl.controllers.base import Controller, ControllerKind
 from snnctl.physics import decision as dp
 from snnctl.physics.params import PlantParams
-from snnctl.snn.bdm import BDMSNN, Decision
+from snnctl.snn.bdm import BDMSNN
 from snnctl.snn.config import BDMSNNConfig
 from snnctl.snn.nograd import no_grad
 from snnctl.snn.rstdp import make_rule
+from snnctl.snn.structure import Decision
 from snnctl.spec import RunSpec
 from snnctl.tasks import Task, make_task
 

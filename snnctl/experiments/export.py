@@ -264,7 +264,7 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
     import nir
 
     from snnctl.controllers.bdm_snn import RUN_ONLY_FIELDS
-    from snnctl.snn.bdm import POPULATIONS, PROJECTIONS
+    from snnctl.snn.structure import POPULATIONS, PROJECTIONS
 
     net, decision = controller.network, controller.decision
     c = net.config

@@ -40,6 +40,7 @@ import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from snnctl.common.io import CheckpointError, atomic_write_json
 from snnctl.common.locks import cache_lock
@@ -298,3 +299,9 @@ def with_training(spec: RunSpec, run_dir: Path) -> RunSpec:
     done = train(spec, (phase.steps,), seed=phase.seed, episode_steps=phase.episode_steps,
                  cache_dir=phase.cache_dir, work_dir=run_dir)
     return dataclasses.replace(spec, checkpoint=str(done.final.path))
+
+
+def run_with_training(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
+    """A run with its training phase (``spec.train``; none: just the run): the phase trains
+    (or finds its controller in the cache), then the run's scored steps start from it."""
+    return session.run(with_training(spec, run_dir), run_dir)

@@ -18,10 +18,8 @@ RETURNS_FILE = "episode_returns.png"
 def plot_returns(run_dir: PathLike) -> list[Path]:
     """Write ``plots/episode_returns.png`` of an episodic run (CartPole): the return of each
     episode, the mean over the solved window, and the solved level (from ``metrics.json``)."""
-    from snnctl.plants.cartpole import METRIC_KEYS
-
     run = Path(run_dir)
-    metrics = read_metrics_json(run / METRICS_FILE, METRIC_KEYS)
+    metrics = read_metrics_json(run / METRICS_FILE, ("episode_returns",))
     returns = np.asarray(metrics.get("episode_returns", []), dtype=np.float64)
     w = int(metrics.get("solved_window", 100))
     level = float(metrics.get("solved_return", np.nan))

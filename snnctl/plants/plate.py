@@ -62,6 +62,10 @@ def _serial_env(spec: RunSpec, run_dir: Path | None) -> Any:
     return SerialPlateEnv(config, params=spec.plant, decision=spec.task)
 
 
+TRAJECTORY_COLUMNS = plate_columns(AXES)
+"""The plate's standard trajectory columns, in file order."""
+
+
 ENVS: dict[str, Callable[[RunSpec, Path | None], Any]] = {
     "sim": _sim_env, "ppo": _sim_env, "serial": _serial_env}
 """The plate's env in each run mode: simulated, or the plate behind ``spec.serial``."""
@@ -75,7 +79,7 @@ class PlatePlant(Plant):
     task_types: ClassVar[tuple[type, ...]] = (DecisionParams,)
     modes: ClassVar[tuple[str, ...]] = tuple(ENVS)
     axis_names: ClassVar[tuple[str, ...]] = AXES
-    columns: ClassVar[tuple[str, ...]] = plate_columns(AXES)
+    columns: ClassVar[tuple[str, ...]] = TRAJECTORY_COLUMNS
     metric_keys: ClassVar[tuple[str, ...]] = required_metric_keys(AXES)
     plant_axes: ClassVar[int] = 2
     """``PlantParams.axes`` of this kind (the beam's is 1)."""

@@ -42,10 +42,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from snnctl.snn.bdm import BDMSNN, Decision, Traces
+from snnctl.snn.bdm import BDMSNN
 from snnctl.snn.config import BDMSNNConfig
 from snnctl.snn.nograd import no_grad
 from snnctl.snn.plasticity import TraceParams, decay_factor
+from snnctl.snn.structure import Decision, Traces
 from snnctl.snn.typed import buffers
 
 _NUMPY_DTYPES: dict[torch.dtype, np.dtype] = {torch.float32: np.dtype(np.float32),

@@ -40,8 +40,14 @@ from snnctl.snn.backends.numba_kernels import (
     reach_steps,
 )
 from snnctl.snn.backends.numba_lanes import decide, decide_parallel
-from snnctl.snn.bdm import INPUT_POPULATION, NOISE_POPULATION, READOUT_POPULATION, Decision, Traces
 from snnctl.snn.noise import noise_table
+from snnctl.snn.structure import (
+    INPUT_POPULATION,
+    NOISE_POPULATION,
+    READOUT_POPULATION,
+    Decision,
+    Traces,
+)
 from snnctl.snn.typed import buffers
 
 if TYPE_CHECKING:

@@ -13,9 +13,15 @@ from typing import TYPE_CHECKING, Any
 import torch
 
 from snnctl.snn import plasticity as pl
-from snnctl.snn.bdm import INPUT_POPULATION, NOISE_POPULATION, READOUT_POPULATION, Decision, Traces
 from snnctl.snn.lif import LIFState, lif_step, scalars
 from snnctl.snn.noise import NOISE_TABLE_SIZE, noise_table
+from snnctl.snn.structure import (
+    INPUT_POPULATION,
+    NOISE_POPULATION,
+    READOUT_POPULATION,
+    Decision,
+    Traces,
+)
 
 if TYPE_CHECKING:
     from snnctl.snn.bdm import BDMSNN
