@@ -19,7 +19,9 @@ from scipy import stats
 
 from snnctl.controllers.region_policy import RegionPolicyController
 from snnctl.envs import BallOnPlateEnv
-from snnctl.experiments.compare import GroupSummary, Stat, main, mean_ci, read_overrides, verdict
+from snnctl.cli.compare import main
+from snnctl.experiments.compare import GroupSummary, read_overrides, verdict
+from snnctl.experiments.stats import Stat, mean_ci
 from snnctl.metrics import MetricsParams, compute_metrics, incomplete_metrics
 from snnctl.plants.plate_figures import FIGURE_FILES, plot_run
 from snnctl.runfiles import (

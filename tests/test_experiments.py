@@ -23,7 +23,7 @@ from scipy import stats
 from test_cli import snnctl
 
 from snnctl.experiments import curves
-from snnctl.experiments.compare import main as compare_main
+from snnctl.cli.compare import main as compare_main
 from snnctl.metrics import MetricsParams, compute_metrics
 from snnctl.runfiles import read_metrics_json, read_trajectory_csv
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from snnctl.experiments.compare import main as compare_main
+from snnctl.cli.compare import main as compare_main
 from snnctl.metrics import MetricsParams, compute_metrics, welch_psd
 from snnctl.plants.plate import TRAJECTORY_COLUMNS
 from snnctl.plants.plate_figures import figure_psd, plot_run, psd_for_plot

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from snnctl.baselines.ppo import (
-    MODEL_FILENAME,
+    MODEL_FILE,
     TB_DIRNAME,
     PlateVecEnv,
     PPOConfig,
@@ -33,7 +33,7 @@ def trained(tmp_path_factory):
 def test_smoke_run_trains_saves_and_reloads(trained):
     run_dir, controller = trained
     assert isinstance(controller, Controller) and controller.name == "ppo"
-    assert (run_dir / MODEL_FILENAME).is_file()
+    assert (run_dir / MODEL_FILE).is_file()
     events = list((run_dir / TB_DIRNAME).rglob("events.out.tfevents.*"))
     assert events, "no TensorBoard event file"
     data = b"".join(p.read_bytes() for p in events)
@@ -43,7 +43,7 @@ def test_smoke_run_trains_saves_and_reloads(trained):
     assert curve.shape == (3, 3)
     np.testing.assert_array_equal(curve[:, 0], [1024, 2048, 3072])
     assert np.all(np.isfinite(curve)) and np.all((curve[:, 2] >= 0) & (curve[:, 2] <= 1))
-    reloaded = PPOController.load(run_dir / MODEL_FILENAME)
+    reloaded = PPOController.load(run_dir / MODEL_FILE)
     obs = np.random.default_rng(0).normal(scale=[0.04, 0.04, 0.2, 0.2], size=(64, 4))
     a = controller.predict(obs)
     assert a.shape == (64, 2) and np.all(np.abs(a) <= 1.0)

@@ -107,7 +107,7 @@ def dlqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: float) -> np.ndarr
     """
     Bc = np.asarray(B, dtype=FLOAT).reshape(-1, 1)
     Rm = np.array([[float(R)]])
-    import scipy.linalg
+    import scipy.linalg  # (as above: deferred, 0.1 s at start-up)
 
     P = scipy.linalg.solve_discrete_are(A, Bc, Q, Rm)
     K = np.linalg.solve(Rm + Bc.T @ P @ Bc, Bc.T @ P @ A)

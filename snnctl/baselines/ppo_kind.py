@@ -50,6 +50,20 @@ def model_path(path: str | Path) -> Path:
     return p / MODEL_FILE if p.is_dir() else p
 
 
+def _sb3() -> Any:
+    """:mod:`snnctl.baselines.ppo` (imported on first use: stable-baselines3 costs ~0.3 s)."""
+    import snnctl.baselines.ppo as ppo  # SB3: heavy, deferred until PPO runs
+
+    return ppo
+
+
+def _sb3_cartpole() -> Any:
+    """:mod:`snnctl.baselines.ppo_cartpole` (imported on first use, as :func:`_sb3`)."""
+    import snnctl.baselines.ppo_cartpole as cartpole  # SB3: heavy, deferred until PPO runs
+
+    return cartpole
+
+
 class PPOKind(ControllerKind):
     """``controller=ppo`` (module docstring)."""
 
@@ -70,20 +84,18 @@ class PPOKind(ControllerKind):
     def build(self, spec: RunSpec, run_dir: Path | None) -> Controller:
         """Train PPO on the run's plant into ``run_dir`` (or take the cached model of the same
         settings, loaded like any model a user hands in before its bytes are copied)."""
-        from snnctl.baselines.ppo import PPOController, train_ppo  # SB3: heavy, deferred
-
         if run_dir is None:
             raise ValueError("training PPO needs a run folder")
         cache = ppo_cache_path(spec)
         with cache_lock(cache):  # parallel jobs of a sweep: one trains, the others wait for it
             if cache is not None and cache.is_file():
                 data = read_user_file(cache)
-                ctrl = PPOController.from_model_data(data, cache, config=spec.ppo,
+                ctrl = _sb3().PPOController.from_model_data(data, cache, config=spec.ppo,
                                                      plant=spec.plant, decision=spec.task)
                 atomic_write_bytes(Path(run_dir) / MODEL_FILE, data)
                 log.info("PPO: reusing the trained model %s", cache)
                 return ctrl
-            ctrl = train_ppo(spec.plant, spec.task, spec.ppo, run_dir,
+            ctrl = _sb3().train_ppo(spec.plant, spec.task, spec.ppo, run_dir,
                              progress_bar=want_bar(spec.progress))
             if cache is not None:
                 atomic_write_bytes(cache, (Path(run_dir) / MODEL_FILE).read_bytes())
@@ -91,14 +103,10 @@ class PPOKind(ControllerKind):
 
     def restore(self, spec: RunSpec) -> Controller:
         """An untrained policy of ``spec.ppo``'s architecture (a checkpoint's weights go in)."""
-        from snnctl.baselines.ppo import PPOController  # SB3: heavy, deferred
-
-        return PPOController.from_config(spec.ppo, plant=spec.plant, decision=spec.task)
+        return _sb3().PPOController.from_config(spec.ppo, plant=spec.plant, decision=spec.task)
 
     def load_model(self, spec: RunSpec, path: Path) -> Controller:
-        from snnctl.baselines.ppo import PPOController  # SB3: heavy, deferred
-
-        return PPOController.load(model_path(path), config=spec.ppo, plant=spec.plant,
+        return _sb3().PPOController.load(model_path(path), config=spec.ppo, plant=spec.plant,
                                   decision=spec.task)
 
     def meta(self, controller: Controller) -> dict[str, Any]:
@@ -114,9 +122,7 @@ class PPOKind(ControllerKind):
     def train(self, spec: RunSpec, seed: int, budgets: tuple[int, ...], entry: Path) -> None:
         """Train from fresh weights up to the largest of ``budgets`` with a snapshot at each
         (stable-baselines3's trainer, not the closed loop), into ``entry``."""
-        from snnctl.baselines.ppo import train_ppo  # SB3: heavy, deferred
-
-        train_ppo(spec.plant, spec.task, self._config(spec, seed, budgets), entry,
+        _sb3().train_ppo(spec.plant, spec.task, self._config(spec, seed, budgets), entry,
                   progress_bar=spec.progress == "bar", snapshots=budgets)
 
     @staticmethod
@@ -131,12 +137,9 @@ class PPOKind(ControllerKind):
         """On an episodic plant the run is PPO's training (it learns from its training
         episodes, as the SNN learns online): every training step of its ``n_envs`` envs goes
         to ``on_row``; the model is saved into ``run_dir``."""
-        from snnctl.baselines.ppo import save_model  # SB3: heavy, deferred
-        from snnctl.baselines.ppo_cartpole import train_on_cartpole  # SB3, as above
-
-        model, _ = train_on_cartpole(spec.plant, spec.task, spec.ppo, spec.seed, on_row,
-                                     max_episodes)
-        save_model(model, Path(run_dir) / MODEL_FILE, spec.ppo)
+        model, _ = _sb3_cartpole().train_on_cartpole(spec.plant, spec.task, spec.ppo,
+                                                     spec.seed, on_row, max_episodes)
+        _sb3().save_model(model, Path(run_dir) / MODEL_FILE, spec.ppo)
         return {"n_envs": spec.ppo.n_envs}
 
 

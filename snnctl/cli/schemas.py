@@ -22,6 +22,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from snnctl.baselines.ppo_config import PPOConfig
@@ -170,8 +171,6 @@ def _no_fields(name: str) -> type:
 
 def register_schemas() -> None:
     """Register the generated schemas in Hydra's ConfigStore (``schema/<group>/<kind>``)."""
-    from hydra.core.config_store import ConfigStore
-
     cs = ConfigStore.instance()
     cs.store(name="run_schema", node=run_schema())
     for group, kinds in kind_schemas().items():
@@ -197,8 +196,6 @@ def _str_keyed(value: object, what: str) -> dict[str, Any]:
 
 def container(node: Any, group: str) -> dict[str, Any]:
     """The config node ``group`` as a plain dict (interpolations resolved); None gives {}."""
-    from omegaconf import OmegaConf
-
     if node is None:
         return {}
     return _str_keyed(OmegaConf.to_container(node, resolve=True), group)

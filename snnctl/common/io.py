@@ -25,6 +25,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Union
 
+import numpy as np
+import torch
+
 PathLike = Union[str, "os.PathLike[str]"]
 
 
@@ -46,8 +49,6 @@ def atomic_write_json(path: PathLike, obj: Any) -> Path:
 
 def atomic_torch_save(path: PathLike, obj: Any) -> Path:
     """``torch.save`` to ``path`` atomically."""
-    import torch
-
     buf = io.BytesIO()
     torch.save(obj, buf)
     return atomic_write_bytes(path, buf.getvalue())
@@ -114,8 +115,6 @@ def safe_torch_load(data: bytes, path: PathLike, what: str = "") -> Any:
     is refused, :class:`PickledObjectsError`, without building anything). ``what`` (e.g.
     ``"policy.pth"``) prefixes the problem when the archive is a member of ``path``.
     """
-    import torch
-
     prefix = f"{what}: " if what else ""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
@@ -178,8 +177,6 @@ _LOCAL_HEADER_MAGIC = b"PK\x03\x04"
 def _pickled_globals(data: bytes) -> list[str]:
     """The ``module.name`` globals a torch archive's pickle refers to beyond plain data
     (read with :mod:`pickletools`-style scanning by torch; nothing is built)."""
-    import torch
-
     try:
         return list(torch.serialization.get_unsafe_globals_in_checkpoint(io.BytesIO(data)))
     except Exception:  # noqa: BLE001 - a damaged pickle: no names to report
@@ -199,8 +196,6 @@ def _weights_only_reason(exc: BaseException) -> str:
 
 
 def _json_default(obj: Any) -> Any:
-    import numpy as np
-
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):

@@ -1,6 +1,7 @@
 """Simulated ball-on-plate: parameters, the one physics step, observers, the decision problem
 and the Gymnasium environments."""
 
+from snnctl import ENV_ID
 from snnctl.envs.ball_on_plate import BallOnPlateEnv, BallOnPlateVectorEnv, make_params
 from snnctl.physics.batch import PlateBatch
 from snnctl.physics.decision import DecisionParams, axis_reward, decode_action, discretise
@@ -14,8 +15,6 @@ from snnctl.physics.plant import (
     measure,
     plant_step,
 )
-
-ENV_ID = "snnctl/BallOnPlate-v0"
 
 __all__ = [
     "ENV_ID", "BallOnPlateEnv", "BallOnPlateVectorEnv", "PlateBatch", "make_params",

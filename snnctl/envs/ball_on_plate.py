@@ -13,12 +13,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.utils import seeding
 
+from snnctl import ENV_MAX_EPISODE_STEPS
 from snnctl.envs.render import render_plate
 from snnctl.physics import decision as dp
 from snnctl.physics.batch import PlateBatch, spaces_of
 from snnctl.physics.params import PlantParams
+from snnctl.physics.state_io import plate_batch_from_data, plate_batch_to_data
 
-DEFAULT_MAX_EPISODE_STEPS = 5000
+DEFAULT_MAX_EPISODE_STEPS = ENV_MAX_EPISODE_STEPS
 """Episode length: 5000 control periods (100 s at 50 Hz), as in the paper."""
 def make_params(kwargs: dict[str, Any], params: PlantParams | None = None,
                 decision: dp.DecisionParams | None = None
@@ -111,15 +113,11 @@ class BallOnPlateEnv(gym.Env):
     def get_state(self) -> dict[str, Any]:
         """Everything needed to continue this env bit for bit, as plain data (a snapshot:
         tensors, ints, dicts; :mod:`snnctl.physics.state_io`)."""
-        from snnctl.physics.state_io import plate_batch_to_data
-
         return {"batch": plate_batch_to_data(self.batch), "needs_reset": self._needs_reset}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Restore :meth:`get_state`; the env's ``np_random`` becomes the plate's stream.
         A state that does not fit this env (one plate, its parameters) is a ``ValueError``."""
-        from snnctl.physics.state_io import plate_batch_from_data
-
         if not isinstance(state, dict) or set(state) != {"batch", "needs_reset"} \
                 or not isinstance(state["needs_reset"], bool):
             raise ValueError("env state must be a dict of 'batch' (plate state) and "

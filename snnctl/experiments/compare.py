@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from snnctl.common.io import atomic_write_text
+from snnctl.experiments import curves
 from snnctl.experiments.records import (  # noqa: F401 (re-exported: the comparison's public names since it began)
     BASE_GROUP_KEY,
     MISSING_VALUE,
@@ -381,8 +382,6 @@ def compare(paths: Sequence[Path], out: Path, group_by: Sequence[str] = (),
 
     Returns (groups, all run records). Raises ``ValueError`` when no run folder is found.
     """
-    from snnctl.experiments import curves
-
     keys = [BASE_GROUP_KEY] + [k for k in dict.fromkeys(group_by) if k != BASE_GROUP_KEY]
     dirs, job_dirs = discover(paths)
     if not dirs and not job_dirs:

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
+
+from snnctl.common.figures import save_figure
 
 CURVE_WIDTH_PER_PLATE_IN = 5.0
 """Width of one plate's column of the figure, inches."""
@@ -65,3 +68,9 @@ def _curve_x(p: Any) -> float:
     """A point's x: its mean training env steps (the budget without a record)."""
     s = p.stats.get("train_env_steps")
     return float(s.mean) if s is not None and s.mean is not None else float(p.budget)
+
+
+def write_curves(path: Path, points: Sequence[Any], target_frac: float, plants: Sequence[str],
+                 rows: Mapping[str, tuple[str, float]], fraction_metric: str) -> Path:
+    """:func:`figure_curves` written as a PNG to ``path``; returns the path."""
+    return save_figure(figure_curves(points, target_frac, plants, rows, fraction_metric), path)

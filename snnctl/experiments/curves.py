@@ -537,8 +537,7 @@ def curve_report(jobs: Sequence[CurveJob], out: Path, confidence: float
                  ) -> tuple[list[CurvePoint], list[str], list[CurveSummary], Path | None]:
     """Points, their metric names, the summaries and the figure (written into ``out``;
     None without any point with a value) of ``jobs``."""
-    from snnctl.common.figures import save_figure  # matplotlib: loaded only to draw
-    from snnctl.experiments.curve_figures import figure_curves  # matplotlib, as above
+    from snnctl.experiments import curve_figures  # matplotlib: loaded only to draw
 
     names = point_names(jobs)
     points = curve_points(jobs, names, confidence)
@@ -547,6 +546,6 @@ def curve_report(jobs: Sequence[CurveJob], out: Path, confidence: float
     if any(p.stats[TIME_IN_TARGET].mean is not None for p in points):
         frac = jobs[0].target_frac if jobs else LearningCurveSpec.target_frac
         plants = plate_order({p.plant for p in points})
-        figure = save_figure(figure_curves(points, frac, plants, ROW_LABELS, TIME_IN_TARGET),
-                             Path(out) / CURVE_FIGURE)
+        figure = curve_figures.write_curves(Path(out) / CURVE_FIGURE, points, frac, plants,
+                                            ROW_LABELS, TIME_IN_TARGET)
     return points, names, summaries, figure

@@ -50,10 +50,16 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Union
 
+import nir
 import numpy as np
 
 from snnctl import __version__
+from snnctl.common.io import atomic_write_bytes
+from snnctl.controllers.bdm_snn import RUN_ONLY_FIELDS
 from snnctl.physics import decision as dp
+from snnctl.runs.checkpoint import checkpoint_path
+from snnctl.runs.session import load_trained as load_run
+from snnctl.snn.structure import POPULATIONS, PROJECTIONS
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -105,7 +111,6 @@ def _read_trained(path: PathLike):  # -> Tuple[BDMSNNController, Checkpoint]
     """:func:`load_trained` and the checkpoint it was read from: the network the checkpoint
     holds on the reference backend (building it compiles nothing; the export runs no
     decision)."""
-    from snnctl.runs.session import load_trained as load_run
 
     return load_run(Path(path), "bdm_snn", backend="reference")
 
@@ -135,7 +140,6 @@ def lif_node(config, n: int, dt_s: float, integration: str = EXACT):
     tau``, ``gain = r dt_s / tau``. Both need ``r = gain / (1 - decay)`` (= 1 /
     leak_rate_per_step); ``tau`` is ``-dt_s / ln(decay)`` or ``dt_s / (1 - decay)``.
     """
-    import nir
 
     if integration not in INTEGRATIONS:
         raise ValueError(f"integration={integration!r} is unknown; allowed: {INTEGRATIONS}")
@@ -167,8 +171,6 @@ def to_nir(controller, plate: int = 0, run: Mapping[str, Any] | None = None,
         integration: the reader's integration scheme the time constants are for
             (:data:`INTEGRATIONS`).
     """
-    require_nir()
-    import nir
 
     if isinstance(dt_s, bool) or not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s)
                                       and dt_s > 0):
@@ -261,10 +263,7 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
              run: Mapping[str, Any]) -> dict[str, Any]:
     """The graph's metadata (see :func:`to_nir`): nested dicts of strings, numbers and arrays
     (what ``nir.write`` stores and ``nir.read`` gives back)."""
-    import nir
 
-    from snnctl.controllers.bdm_snn import RUN_ONLY_FIELDS
-    from snnctl.snn.structure import POPULATIONS, PROJECTIONS
 
     net, decision = controller.network, controller.decision
     c = net.config
@@ -421,9 +420,7 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
 def write_nir(graph, out: PathLike, force: bool = False) -> Path:
     """Write ``graph`` to ``out`` atomically (``nir.write``); an existing ``out`` is only
     replaced with ``force``. A path that cannot be written is a ``ValueError`` naming it."""
-    import nir
 
-    from snnctl.common.io import atomic_write_bytes
 
     p = Path(out)
     if p.is_dir():
@@ -445,9 +442,7 @@ def export_run(run: PathLike, out: PathLike, force: bool = False, plate: int = 0
     """Export the trained BDM-SNN of run folder (or ``checkpoint.pt``) ``run`` to the NIR file
     ``out`` (:func:`to_nir`, :func:`write_nir`); returns its path. Errors are ``ValueError``
     naming the bad path or value."""
-    from snnctl.runs.checkpoint import checkpoint_path
 
-    require_nir()
     p = Path(out)
     if p.exists() and not force and not p.is_dir():
         raise ValueError(f"output {p} already exists; pass --force (force=True) to overwrite it")
@@ -457,12 +452,3 @@ def export_run(run: PathLike, out: PathLike, force: bool = False, plate: int = 0
             "mode": ck.spec.mode}
     graph = to_nir(ctrl, plate=plate, run=info, dt_s=dt_s, integration=integration)
     return write_nir(graph, p, force=force)
-
-
-def require_nir() -> None:
-    """Raise ``ValueError`` saying how to install the ``nir`` package when it is missing."""
-    try:
-        import nir  # noqa: F401 (the import is the check: is nir installed?)
-    except ImportError:
-        raise ValueError("exporting to NIR needs the nir package: pip install 'snnctl[nir]' "
-                         "(or pip install nir)") from None

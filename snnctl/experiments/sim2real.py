@@ -38,7 +38,6 @@ the control after it the closed loop with learning on.
 from __future__ import annotations
 
 import dataclasses
-import io
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -47,9 +46,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from matplotlib.figure import Figure
 from scipy.stats import wasserstein_distance
 from torch import nn
 
+from snnctl.common.figures import png_bytes
 from snnctl.common.io import atomic_write_bytes, atomic_write_json
 from snnctl.controllers.base import CONTROLLERS
 from snnctl.loop.core import Callback, ClosedLoop, LoopOptions, LoopState, Recorder
@@ -60,6 +61,8 @@ from snnctl.spec import RunSpec
 RESULT_FILE = "sim2real.json"
 HIST_FILE = "pm_rates_hist.png"
 CONTROL_FILE = "sim2real_control.json"
+HIST_FIGURE_IN = (9.0, 3.4)
+"""Size of the histogram figure, inches."""
 HIST_HEADROOM = 1.05
 """The histograms reach 5 % beyond the largest rate seen."""
 
@@ -343,13 +346,9 @@ def histograms(result: Sim2RealResult, bins: int) -> dict[str, Any]:
 
 def plot_histograms(result: Sim2RealResult, bins: int) -> bytes:
     """PNG of the PM firing-rate histograms: simulation vs target before / after."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     edges = hist_edges(result, bins)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
+    fig = Figure(figsize=HIST_FIGURE_IN)
+    axes = fig.subplots(1, 2, sharey=True)
     for ax, (name, rates) in zip(axes, (("before", result.before_rates),
                                         ("after", result.after_rates))):
         ax.hist(np.clip(result.reference_rates.ravel(), 0, edges[-1]), bins=edges,
@@ -363,10 +362,7 @@ def plot_histograms(result: Sim2RealResult, bins: int) -> bytes:
     axes[1].set_title(f"after: exc x{result.excitatory:.2f}, inh x{result.inhibitory:.2f}, "
                       f"distance {result.distance_after:.3f}", fontsize=9)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    return buf.getvalue()
+    return png_bytes(fig)
 
 
 def run_calibration(controller: Any, sim_env: Any, target_env: Any, run_dir: str,

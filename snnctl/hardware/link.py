@@ -13,6 +13,8 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any, TypeGuard, TypeVar
 
+import serial
+
 from snnctl import protocol as pr
 from snnctl.hardware.config import SerialConfig
 
@@ -56,8 +58,6 @@ class PlateFaultError(SerialLinkError):
 
 
 def _open_port(config: SerialConfig):
-    import serial
-
     try:
         port = serial.serial_for_url(config.url, baudrate=config.baudrate,
                                      timeout=config.read_timeout_s,

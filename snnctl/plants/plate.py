@@ -71,6 +71,13 @@ ENVS: dict[str, Callable[[RunSpec, Path | None], Any]] = {
 """The plate's env in each run mode: simulated, or the plate behind ``spec.serial``."""
 
 
+def _figures() -> Any:
+    """:mod:`snnctl.plants.plate_figures` (imported on first use: matplotlib costs ~1 s)."""
+    from snnctl.plants import plate_figures  # matplotlib: loaded only to draw
+
+    return plate_figures
+
+
 class PlatePlant(Plant):
     """The ball on the plate (module docstring)."""
 
@@ -163,20 +170,14 @@ class PlatePlant(Plant):
 
     @classmethod
     def draw(cls, **kwargs: Any) -> list[Path]:
-        from snnctl.plants import plate_figures  # matplotlib: loaded only to draw
-
-        return plate_figures.plot_run(axes=cls.axis_names, **kwargs)
+        return _figures().plot_run(axes=cls.axis_names, **kwargs)
 
     @classmethod
     def warm_up(cls) -> None:
-        from snnctl.plants import plate_figures  # matplotlib: loaded only to draw
-
-        plate_figures.warm_up(axes=cls.axis_names)
+        _figures().warm_up(axes=cls.axis_names)
 
     @classmethod
     def comparison_figures(cls, out: Path, groups: Any) -> tuple[list[Path], list[str]]:
         """The comparison report's overlay figures of groups of this plant's runs
         (:func:`snnctl.plants.plate_figures.comparison_figures`)."""
-        from snnctl.plants import plate_figures  # matplotlib: loaded only to draw
-
-        return plate_figures.comparison_figures(out, groups, axes=cls.axis_names)
+        return _figures().comparison_figures(out, groups, axes=cls.axis_names)

@@ -30,6 +30,24 @@ from typing import Any
 
 import numpy as np
 
+import numpy._core.multiarray as np_multiarray
+import numpy.random._pickle as np_pickle
+import numpy.random.bit_generator as np_bitgen
+from snnctl.baselines.classical import LQRConfig, PDConfig
+from snnctl.baselines.ppo_config import PPOConfig
+from snnctl.physics.batch import PlateBatch
+from snnctl.physics.state_io import BIT_GENERATORS
+from snnctl.hardware.config import SerialConfig
+from snnctl.metrics import MetricsParams
+from snnctl.physics.decision import DecisionParams
+from snnctl.physics.observer import ObserverState
+from snnctl.physics.params import PlantParams
+from snnctl.physics.plant import NoiseStreams, PlantState
+from snnctl.snn.config import BDMSNNConfig
+from snnctl.spec import RunSpec
+from snnctl.physics.state_io import plate_batch_to_data
+import torch
+
 from snnctl.runs.checkpoint import (
     CHECKPOINT_VERSION,
     LEGACY_CHECKPOINT_GLOBAL,
@@ -70,23 +88,6 @@ wrote format 1; several have moved since): class name -> its pickled module(s)."
 def legacy_globals() -> list[tuple[Callable[..., Any], str]]:
     """The (object, pickled name) pairs a format-1 checkpoint of snnctl's built-in
     controllers names, beyond what ``torch.load(weights_only=True)`` allows anyway."""
-    import numpy._core.multiarray as np_multiarray
-    import numpy.random._pickle as np_pickle
-    import numpy.random.bit_generator as np_bitgen
-
-    from snnctl.baselines.classical import LQRConfig, PDConfig
-    from snnctl.baselines.ppo_config import PPOConfig
-    from snnctl.physics.batch import PlateBatch
-    from snnctl.physics.state_io import BIT_GENERATORS
-    from snnctl.hardware.config import SerialConfig
-    from snnctl.metrics import MetricsParams
-    from snnctl.physics.decision import DecisionParams
-    from snnctl.physics.observer import ObserverState
-    from snnctl.physics.params import PlantParams
-    from snnctl.physics.plant import NoiseStreams, PlantState
-    from snnctl.snn.config import BDMSNNConfig
-    from snnctl.spec import RunSpec
-
     snnctl_classes = [RunSpec, PlantParams, DecisionParams, MetricsParams, BDMSNNConfig,
                       PDConfig, LQRConfig, PPOConfig, SerialConfig, PlateBatch, NoiseStreams,
                       PlantState, ObserverState]
@@ -116,8 +117,6 @@ def migrate_checkpoint(old: str | Path, new: str | Path) -> Path:
     Raises ``ValueError`` (:class:`~snnctl.common.io.CheckpointError`) if ``old`` is not a readable
     format-1 snnctl checkpoint or ``new`` exists.
     """
-    import torch
-
     src = checkpoint_path(old)
     dst = Path(new)
     if dst.exists():
@@ -161,8 +160,6 @@ def migrate_checkpoint(old: str | Path, new: str | Path) -> Path:
 
 def _converted(state: dict) -> Checkpoint:
     """The :class:`Checkpoint` of an unpickled format-1 state dict."""
-    from snnctl.physics.state_io import plate_batch_to_data
-
     env = state.get("env")
     env_data = None
     if env is not None:

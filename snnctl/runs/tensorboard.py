@@ -48,7 +48,7 @@ class RunLogger:
 
     def __init__(self, log_dir: Path, spec: Any, purge_step: int | None = None,
                  controller: Any = None):
-        from torch.utils.tensorboard import SummaryWriter
+        from torch.utils.tensorboard import SummaryWriter  # (tensorboard: ~0.5 s, only a run logs)
 
         self.spec = spec
         self.writer = SummaryWriter(log_dir=str(log_dir), purge_step=purge_step or None)

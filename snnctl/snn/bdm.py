@@ -49,6 +49,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from snnctl.snn.backends import select_backend
 from snnctl.snn.config import BDMSNNConfig
 from snnctl.snn.lif import LIFParams
 from snnctl.snn.nograd import no_grad
@@ -143,7 +144,6 @@ class BDMSNN(nn.Module):
         self.register_buffer("visits", torch.zeros(0))
         self.register_buffer("noise_pos", torch.zeros(0, dtype=torch.int64))
         self.register_buffer("seeds", torch.zeros(0, dtype=torch.int64))
-        from snnctl.snn.backends import select_backend
         self.backend = select_backend(config.backend, self)
         """The backend that simulates the decisions (``backend.name``)."""
         self.resize(batch, seeds)
@@ -201,7 +201,6 @@ class BDMSNN(nn.Module):
         self._w_key, self._w_cache, self._checked = (), None, (torch.zeros(0), -1)
         self.__dict__.pop("_watch", None)
         self.dtype = self.bias.dtype
-        from snnctl.snn.backends import select_backend
         self.backend = select_backend(self.config.backend, self)   # re-checked for the new
         return out                                                 # dtype / device
 

@@ -14,6 +14,7 @@ import warnings
 from dataclasses import dataclass
 from typing import Any
 
+from snnctl.snn.backends import registered
 from snnctl.snn.lif import LIFParams
 
 RULES = ("snnctl", "braincog")
@@ -211,7 +212,6 @@ class BDMSNNConfig:
         if not isinstance(self.learn, bool):
             raise ValueError(f"learn={self.learn!r} must be a bool")
         self._map_deprecated()
-        from snnctl.snn.backends import registered
         if self.backend not in registered():
             raise ValueError(f"backend={self.backend!r} is not registered; registered: "
                              f"{registered()}")

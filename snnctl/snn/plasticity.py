@@ -39,6 +39,8 @@ from typing import Any, NamedTuple
 
 import torch
 
+from snnctl.snn.lif import scalars
+
 Array = Any
 """A torch tensor, a NumPy array or a scalar: the functions below accept any of them."""
 
@@ -97,7 +99,6 @@ def decision_stdp(arrival: torch.Tensor, post: torch.Tensor, running: torch.Tens
     Returns:
         (B, S) d: sum over the running steps t of elig_decay^(steps-1-t) * stdp[t].
     """
-    from snnctl.snn.lif import scalars
     k = scalars((params.pre_decay, params.post_decay, params.a_plus, params.a_minus,
                  params.elig_decay), post.dtype, post.device)
     x_pre = torch.zeros_like(post[0])

@@ -28,6 +28,9 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 
+from snnctl.snn.backends import numba as numba_backend
+from snnctl.snn.backends import reference
+
 if TYPE_CHECKING:
     from snnctl.snn.bdm import BDMSNN, Decision, Traces
     from snnctl.snn.rstdp import RSTDPRule
@@ -86,14 +89,12 @@ def register_backend(name: str, factory: Factory, unavailable: Availability) -> 
 
 def registered() -> tuple[str, ...]:
     """Names a config may give: ``auto`` and every registered backend."""
-    _register_builtin()
     return (AUTO,) + tuple(sorted(_REGISTRY))
 
 
 def select_backend(name: str, net: BDMSNN) -> Backend:
     """The backend ``name`` for ``net`` (``auto``: the first of :data:`AUTO_ORDER` that can
     run it, logged)."""
-    _register_builtin()
     if name == AUTO:
         reasons: list[str] = []
         for cand in AUTO_ORDER:
@@ -116,15 +117,5 @@ def select_backend(name: str, net: BDMSNN) -> Backend:
     return factory(net)
 
 
-_BUILTIN: list[bool] = []
-
-
-def _register_builtin() -> None:
-    if _BUILTIN:
-        return
-    _BUILTIN.append(True)
-    from snnctl.snn.backends import numba as numba_backend
-    from snnctl.snn.backends import reference
-
-    register_backend("reference", reference.ReferenceBackend, lambda net: None)
-    register_backend("numba", numba_backend.NumbaBackend, numba_backend.unavailable)
+register_backend("reference", reference.ReferenceBackend, lambda net: None)
+register_backend("numba", numba_backend.NumbaBackend, numba_backend.unavailable)
