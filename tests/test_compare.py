@@ -10,78 +10,68 @@ from __future__ import annotations
 import csv
 import json
 import math
-import time
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy import stats
 
-from snnctl.controllers.region_policy import RegionPolicyController
-from snnctl.envs import BallOnPlateEnv
 from snnctl.cli.compare import main
 from snnctl.experiments.compare import GroupSummary, read_overrides, verdict
 from snnctl.experiments.stats import Stat, mean_ci
-from snnctl.metrics import MetricsParams, compute_metrics, incomplete_metrics
+from snnctl.metrics import (
+    REQUIRED_METRIC_KEYS,
+    MetricsParams,
+    compute_metrics,
+    incomplete_metrics,
+)
+from snnctl.physics.params import PlantParams
+from snnctl.plants.plate import TRAJECTORY_COLUMNS
 from snnctl.plants.plate_figures import FIGURE_FILES, plot_run
 from snnctl.runfiles import (
-    TRAJECTORY_COLUMNS,
-    evaluate_run,
     read_metrics_json,
     read_trajectory_csv,
     write_metrics_json,
     write_trajectory_csv,
 )
+from snnctl.runs import session
+from snnctl.spec import RunSpec
 
 STEPS = 400
 """Steps per fixture run (8 s at 50 Hz): the evaluation window (last half) holds 200 samples."""
 NPERSEG = 128
 """Welch segment of the fixture runs (their evaluation window is shorter than the default)."""
+SHORT_NPERSEG = 8
+"""The Welch segment of the short runs that only feed the file-format tests."""
 SEEDS = (0, 1, 2)
 TURBULENCE_HZ = (0.0, 0.5)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 def simulate(seed: int, turbulence_hz: float, steps: int) -> dict[str, np.ndarray]:
-    """Trajectory columns of one episode of the reference policy."""
-    env = BallOnPlateEnv(turbulence_rate_hz=turbulence_hz)
-    ctrl = RegionPolicyController(env.params, env.decision)
-    obs, info = env.reset(seed=seed)
-    ctrl.reset(1, seed)
-    rows = {k: [] for k in TRAJECTORY_COLUMNS}
-    for step in range(steps):
-        t0 = time.perf_counter_ns()
-        action = ctrl.predict(obs)[0]
-        decision_us = (time.perf_counter_ns() - t0) / 1e3
-        obs, _, terminated, _, info = env.step(action)
-        ctrl.observe(obs[None], info["axis_reward"][None], info, np.array([terminated]))
-        values = dict(
-            step=step, t_s=info["t_s"], x_m=obs[0], y_m=obs[1], true_x_m=info["pos_m"][0],
-            true_y_m=info["pos_m"][1], vx_m_s=obs[2], vy_m_s=obs[3],
-            target_x_m=env.params.target_m[0], target_y_m=env.params.target_m[1],
-            tilt_cmd_x_rad=info["cmd_rad"][0], tilt_cmd_y_rad=info["cmd_rad"][1],
-            state_x=info["state"][0], state_y=info["state"][1], action_x=action[0],
-            action_y=action[1], reward_x=info["axis_reward"][0],
-            reward_y=info["axis_reward"][1], in_target=info["in_target"],
-            decision_us=decision_us)
-        for k, v in values.items():
-            rows[k].append(v)
-        if terminated:
-            break
-    return {k: np.asarray(v) for k, v in rows.items()}
+    """The trajectory of a run of the reference policy (the runner's, in a folder of its own;
+    shorter than the metrics' window: scored as incomplete)."""
+    with tempfile.TemporaryDirectory() as d:
+        return write_run(Path(d) / "run", seed, turbulence_hz, steps, nperseg=SHORT_NPERSEG)
 
 
 def write_run(run_dir: Path, seed: int, turbulence_hz: float, steps: int = STEPS,
-              completed: bool = True) -> dict[str, np.ndarray]:
-    """A run folder: .hydra/overrides.yaml, trajectory.csv, metrics.json."""
-    traj = simulate(seed, turbulence_hz, steps)
+              completed: bool = True, nperseg: int = NPERSEG) -> dict[str, np.ndarray]:
+    """A run folder of the reference policy (the runner's: trajectory.csv, metrics.json) and
+    the .hydra/overrides.yaml a sweep's job has; returns its trajectory."""
+    spec = RunSpec(seed=seed, steps=steps, plant=PlantParams(turbulence_rate_hz=turbulence_hz),
+                   controller="region_policy", metrics=MetricsParams(nperseg=nperseg),
+                   checkpoint_every=0, tb_every=0, tb_scalar_every=0, progress="none",
+                   plots=False)
+    session.run(spec, run_dir)
     (run_dir / ".hydra").mkdir(parents=True)
     (run_dir / ".hydra" / "overrides.yaml").write_text(
         f"- controller=region_policy\n- seed={seed}\n- env.turbulence_rate_hz={turbulence_hz}\n")
-    write_trajectory_csv(run_dir / "trajectory.csv", traj)
-    meta = {"seed": seed, "controller": "region_policy", "mode": "sim", "completed": completed}
-    evaluate_run(run_dir, MetricsParams(nperseg=NPERSEG), meta=meta)
-    return traj
+    if not completed:
+        m = read_metrics_json(run_dir / "metrics.json")
+        write_metrics_json(run_dir / "metrics.json", {**m, "completed": False})
+    return read_trajectory_csv(run_dir / "trajectory.csv")
 
 
 @pytest.fixture(scope="module")
@@ -127,9 +117,10 @@ def read_csv(path: Path):
 def test_trajectory_csv_round_trips_bit_for_bit(tmp_path):
     traj = simulate(4, 0.5, 60)
     traj["extra_col"] = np.linspace(0, 1, len(traj["step"])) / 3
-    path = write_trajectory_csv(tmp_path / "t.csv", traj)
+    path = write_trajectory_csv(tmp_path / "t.csv", traj, TRAJECTORY_COLUMNS)
     back = read_trajectory_csv(path)
-    assert list(back) == list(TRAJECTORY_COLUMNS) + ["extra_col"]
+    extras = sorted(set(traj) - set(TRAJECTORY_COLUMNS))
+    assert "extra_col" in extras and list(back) == list(TRAJECTORY_COLUMNS) + extras
     for name, col in traj.items():
         assert np.array_equal(back[name], col.astype(back[name].dtype)), name
     assert back["in_target"].dtype == bool and back["step"].dtype == np.int64
@@ -140,13 +131,13 @@ def test_trajectory_csv_rejects_missing_or_ragged_columns(tmp_path):
     traj = simulate(4, 0.0, 10)
     with pytest.raises(ValueError, match="true_x_m"):
         write_trajectory_csv(tmp_path / "t.csv", {k: v for k, v in traj.items()
-                                                  if k != "true_x_m"})
-    traj["reward_x"] = traj["reward_x"][:-1]
+                                                  if k != "true_x_m"}, TRAJECTORY_COLUMNS)
+    traj["env_reward_x"] = traj["env_reward_x"][:-1]
     with pytest.raises(ValueError, match="unequal lengths"):
         write_trajectory_csv(tmp_path / "t.csv", traj)
     (tmp_path / "bad.csv").write_text("step,t_s\n1,2\n")
     with pytest.raises(ValueError, match="lacks column"):
-        read_trajectory_csv(tmp_path / "bad.csv")
+        read_trajectory_csv(tmp_path / "bad.csv", TRAJECTORY_COLUMNS)
 
 
 def test_metrics_json_is_nan_free_and_requires_keys(tmp_path):
@@ -160,17 +151,19 @@ def test_metrics_json_is_nan_free_and_requires_keys(tmp_path):
     assert read_metrics_json(path)["decision_us_max"] is None
     del m["seed"]
     with pytest.raises(ValueError, match="seed"):
-        write_metrics_json(tmp_path / "m2.json", m)
+        write_metrics_json(tmp_path / "m2.json", m, REQUIRED_METRIC_KEYS)
     # an interrupted run that could not be scored: missing metrics are written as null
     partial = {"seed": 1, "controller": "lqr", "mode": "sim", "completed": False, "steps": 40,
                "error": "too short"}
-    back = read_metrics_json(write_metrics_json(tmp_path / "m3.json", partial))
+    back = read_metrics_json(write_metrics_json(tmp_path / "m3.json", partial,
+                                                REQUIRED_METRIC_KEYS))
     assert back["std_error_x_m"] is None and back["error"] == "too short"
     with pytest.raises(ValueError, match="std_error_x_m"):
-        write_metrics_json(tmp_path / "m4.json", dict(partial, completed=True))
+        write_metrics_json(tmp_path / "m4.json", dict(partial, completed=True),
+                           REQUIRED_METRIC_KEYS)
 
 
-def test_evaluate_run_scores_the_written_trajectory(sweep):
+def test_the_stored_metrics_score_the_written_trajectory(sweep):
     stored = read_metrics_json(sweep / "0" / "metrics.json")
     direct = compute_metrics(simulate(SEEDS[0], TURBULENCE_HZ[0], STEPS),
                              MetricsParams(nperseg=NPERSEG), meta={

@@ -22,8 +22,8 @@ import pytest
 from scipy import stats
 from test_cli import snnctl
 
-from snnctl.experiments import curves
 from snnctl.cli.compare import main as compare_main
+from snnctl.experiments import curves
 from snnctl.metrics import MetricsParams, compute_metrics
 from snnctl.runfiles import read_metrics_json, read_trajectory_csv
 

@@ -14,13 +14,13 @@ import pytest
 import torch
 from torch import nn
 
+from snnctl.controllers.base import CONTROLLERS, ControllerKind
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
 from snnctl.experiments import sim2real as s2r
 from snnctl.hardware import SerialConfig, SerialPlateEnv
 from snnctl.physics import decision as dp
 from snnctl.snn.lif import LIFParams, lif_init, lif_step
 from snnctl.snn.projections import EXCITATORY, INHIBITORY, Projection, make_mask
-from snnctl.controllers.base import CONTROLLERS, ControllerKind
 from snnctl.tasks.plate import as_batch
 
 PLANT = PlantParams()
