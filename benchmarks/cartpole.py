@@ -58,7 +58,7 @@ def one_run(method: str, seed: int, out: Path) -> tuple[str, int, dict | None, f
                 f"controller={'ppo' if method == 'ppo' else 'bdm_snn_cartpole'}",
                 f"seed={seed}", f"hydra.run.dir={run_dir}", "progress=none", "plots=false"]
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "snnctl.cli.app", *args], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "snnctl.cli", *args], capture_output=True,
                           text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:

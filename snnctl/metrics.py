@@ -36,6 +36,8 @@ DB_PER_BEL = 10.0
 META_KEYS = ("seed", "controller", "mode", "completed")
 """Keys :func:`compute_metrics` requires in ``meta`` (any other meta keys are copied too)."""
 
+REQUIRED_PERCENTILES = (50.0, 99.0)
+"""Latency percentiles every ``metrics.json`` has (``decision_us_p50``, ``decision_us_p99``)."""
 AXES = ("x", "y")
 """The plate's axes, in the order of an ``(N, 2)`` signal's columns."""
 
@@ -80,7 +82,7 @@ def _is_number(x: Any) -> bool:
 
 @dataclass(frozen=True)
 class MetricsParams:
-    """Every parameter of the evaluation (see ``shared/spec/metrics.md``).
+    """Every parameter of the evaluation (see ``docs/reference/metrics.md``).
 
     The defaults are the spec's; ``fs_hz`` must equal 1 / ``control_period_s`` of the run and
     ``target_half_width_m`` the run's ``d_target_m`` (use :meth:`for_run`).
@@ -157,6 +159,11 @@ class MetricsParams:
             if not (math.isfinite(q) and 0 <= q <= 100):
                 raise ValueError(f"latency_percentiles={self.latency_percentiles!r}: each must "
                                  f"be in [0, 100]")
+        missing = [q for q in REQUIRED_PERCENTILES if q not in self.latency_percentiles]
+        if missing:
+            raise ValueError(f"latency_percentiles={list(self.latency_percentiles)!r} must "
+                             f"include {list(REQUIRED_PERCENTILES)} (every metrics.json has "
+                             f"decision_us_p50 and _p99); add others beside them")
 
     @property
     def noverlap(self) -> int:
@@ -455,9 +462,8 @@ def error_signal_m(traj: Mapping[str, np.ndarray], axes: tuple[str, ...] = AXES
 def run_clock_s(n_steps: int, fs_hz: float) -> np.ndarray:
     """Time since the run started of each of ``n_steps`` rows, s: ``(k + 1) / fs_hz``.
 
-    Row k is logged after the (k+1)-th control step. For a single simulated episode this is the
-    ``t_s`` column; unlike ``t_s`` (the plant clock, restarted at every episode reset) it is
-    monotonic over a whole run.
+    Row k is logged after the (k+1)-th control step: the plate's ``t_s`` column (monotonic
+    over a whole run, across its episodes).
     """
     return (np.arange(int(n_steps), dtype=np.float64) + 1.0) / float(fs_hz)
 

@@ -1,4 +1,4 @@
-"""Plate serial protocol v1 (``shared/spec/protocol.md``): framing and parsing over bytes.
+"""Plate serial protocol v1 (``docs/reference/protocol.md``): framing and parsing over bytes.
 
 Pure functions; no I/O. A line is ``$BODY*HH\\n`` where BODY is comma-separated fields and HH
 is the XOR of every byte of BODY as two upper-case hex digits (the NMEA 0183 checksum); a

@@ -62,8 +62,12 @@ class RunSpec:
     """Everything a run needs, as typed objects (no Hydra)."""
 
     mode: str = "sim"
+    """What runs (:data:`MODES`): ``sim`` the simulated plant, ``ppo`` PPO trained then
+    evaluated on it, ``serial`` a plate over a serial port (``serial.url``)."""
     seed: int = 0
+    """Seeds the plant's random streams and the controller (row k of a BDM-SNN: ``seed + k``)."""
     steps: int = 5000
+    """Control steps of the run (5000 at 50 Hz: 100 s); a bound when ``episodes`` is set."""
     episode_steps: int = 0
     """Simulation: steps per episode — after that many the plate restarts from a new random
     start and the learner keeps its weights (0: one episode per run, a new one only after a
@@ -81,6 +85,7 @@ class RunSpec:
     """The task config: the plate's :class:`~snnctl.physics.decision.DecisionParams`, or
     another plant's (:class:`~snnctl.tasks.cartpole.CartPoleParams`)."""
     controller: str = "bdm_snn"
+    """The controller kind (:data:`snnctl.controllers.CONTROLLERS`)."""
     controller_config: Any = None
     """The controller's own config dataclass (None for controllers without one)."""
     metrics: MetricsParams = field(default_factory=MetricsParams)
@@ -102,6 +107,8 @@ class RunSpec:
     log_every: int = 500
     """Steps between plain progress log lines when no progress bar is shown."""
     progress: str = "auto"
+    """What a running run shows (:data:`PROGRESS`): ``auto`` a progress bar on a terminal and
+    plain lines otherwise, ``bar``, ``log`` (a line every ``log_every`` steps), ``none``."""
     plots: bool = True
     """Write ``plots/`` at the end."""
     config_text: str = ""

@@ -37,6 +37,9 @@ def register_snn_wrapper(name, wrap):
         def record(self, controller):
             return super().record(controller.inner)
 
+        def warm_up(self, controller, obs, env_reward):
+            super().warm_up(controller.inner, obs, env_reward)
+
         def meta(self, controller):
             return super().meta(controller.inner)
 

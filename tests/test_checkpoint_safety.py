@@ -26,6 +26,8 @@ import numpy as np
 import pytest
 import torch
 
+from snnctl.baselines.ppo_config import MODEL_FILE
+from snnctl.baselines.ppo_kind import ppo_cache_path
 from snnctl.common import plaindata
 from snnctl.common.io import CheckpointError, safe_torch_load
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
@@ -184,11 +186,11 @@ def test_resume_refuses_a_payload_without_running_it(tmp_path):
 
 
 def test_sim2real_refuses_a_payload_without_running_it(tmp_path, capsys):
-    from snnctl.experiments import sim2real as s2r
+    from snnctl.cli import sim2real as s2r
 
     marker = tmp_path / "pwned"
     folder = payload_checkpoint(tmp_path / "evil", marker)
-    loose = tmp_path / "model.pt"  # not named checkpoint.pt: the BDMSNNController.save path
+    loose = tmp_path / "model.pt"  # a pickle under another name than checkpoint.pt
     torch.save({"plant": Payload(marker), "state": {}}, loose)
     for given in (folder, loose):
         code = s2r.main(["--checkpoint", str(given), "--run-dir", str(tmp_path / "s2r"),
@@ -261,7 +263,7 @@ def test_ppo_cache_refuses_a_payload_without_running_it(tmp_path):
 
     marker = tmp_path / "pwned"
     s = ppo_spec(tmp_path)
-    cache = runner.ppo_cache_path(s)
+    cache = ppo_cache_path(s)
     cache.parent.mkdir(parents=True)
     buf = io.BytesIO()
     torch.save({"weight": Payload(marker)}, buf)
@@ -282,13 +284,13 @@ def test_ppo_model_data_entry_is_never_read(tmp_path):
 
     marker = tmp_path / "pwned"
     s = ppo_spec(tmp_path)
-    cache = runner.ppo_cache_path(s)
+    cache = ppo_cache_path(s)
     cache.parent.mkdir(parents=True)
     plain = untrained_model_bytes(s.ppo, tmp_path)
     cache.write_bytes(rewritten_zip(plain, {"data": sb3_payload_data(marker)}))
     runner.run(s, tmp_path / "run")
     assert not marker.exists()
-    assert (tmp_path / "run" / runner.PPO_MODEL_FILE).read_bytes() == cache.read_bytes()
+    assert (tmp_path / "run" / MODEL_FILE).read_bytes() == cache.read_bytes()
     obs = np.random.default_rng(0).normal(scale=[0.04, 0.04, 0.2, 0.2], size=(16, 4))
     (tmp_path / "plain.zip").write_bytes(plain)
     np.testing.assert_array_equal(PPOController.load(cache).predict(obs),
@@ -428,11 +430,11 @@ def test_bad_resume_is_refused_and_writes_nothing(kind, tmp_path, good, region_r
 
 @pytest.mark.parametrize("kind", ["truncated", "foreign_pt", "damaged", "version_1"])
 def test_bad_sim2real_checkpoint_is_refused(kind, tmp_path, good, region_run):
-    from snnctl.experiments.sim2real import _load_snn
+    from snnctl.runs.session import load_trained
 
     given, named, words = bad_checkpoint(kind, tmp_path, good, region_run)
     with pytest.raises(CheckpointError) as info:
-        _load_snn(str(given))
+        load_trained(str(given), "bdm_snn")
     assert_one_line(info.value, named, words)
 
 
@@ -467,7 +469,7 @@ def test_env_state_that_does_not_fit_is_a_checkpoint_error(tmp_path, good):
 
 # --- the command line
 def snnctl(args, cwd: Path):
-    return subprocess.run([sys.executable, "-m", "snnctl.cli.app", *args], cwd=cwd, env=ENV,
+    return subprocess.run([sys.executable, "-m", "snnctl.cli", *args], cwd=cwd, env=ENV,
                           capture_output=True, text=True, timeout=240)
 
 
@@ -553,7 +555,8 @@ def test_checkpoint_file_is_plain_data(good):
     assert torch.serialization.get_unsafe_globals_in_checkpoint(path) == []
     data = torch.load(path, weights_only=True)
     assert sorted(data) == sorted(checkpoint.CHECKPOINT_KEYS)
-    assert data["format"] == checkpoint.CHECKPOINT_FORMAT and data["version"] == 2
+    assert data["format"] == checkpoint.CHECKPOINT_FORMAT
+    assert data["version"] == checkpoint.CHECKPOINT_VERSION
     assert all(isinstance(t, torch.Tensor) for t in data["tensors"].values())
     tree = json.loads(data["json"])
     assert tree["spec"][plaindata.TAG] == "RunSpec"
@@ -569,9 +572,9 @@ def test_migration_refuses_what_is_not_a_format_1_snnctl_checkpoint(tmp_path, go
         migrate_checkpoint(evil, tmp_path / "out.pt")
     # A format-1 checkpoint with one more global is refused before unpickling.
     v1 = write_v1(good, tmp_path / "v1.pt")
-    state = torch.load(v1, weights_only=False)
-    state["extra"] = Payload(marker)
     with format_1_names():
+        state = torch.load(v1, weights_only=False)
+        state["extra"] = Payload(marker)
         torch.save(state, tmp_path / "v1_evil.pt")
     with pytest.raises(CheckpointError, match=r"it names \['io.open'\]"):
         migrate_checkpoint(tmp_path / "v1_evil.pt", tmp_path / "out.pt")
@@ -584,7 +587,7 @@ def test_migration_refuses_what_is_not_a_format_1_snnctl_checkpoint(tmp_path, go
 
 def test_migration_command_warns_converts_and_the_result_loads(tmp_path, good):
     v1 = write_v1(good, tmp_path / "old.pt")
-    proc = subprocess.run([sys.executable, "-m", "snnctl.runs.migrate", str(v1),
+    proc = subprocess.run([sys.executable, "-m", "snnctl.cli.migrate", str(v1),
                            str(tmp_path / "new.pt")], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, proc.stderr

@@ -22,7 +22,7 @@ ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "PYTHONUNBUFFERED": "1"}
 
 
 def snnctl(args, cwd: Path, timeout: float = 240, check: bool = True):
-    proc = subprocess.run([sys.executable, "-m", "snnctl.cli.app", *args], cwd=cwd, env=ENV,
+    proc = subprocess.run([sys.executable, "-m", "snnctl.cli", *args], cwd=cwd, env=ENV,
                           capture_output=True, text=True, timeout=timeout)
     if check and proc.returncode != 0:
         raise AssertionError(f"snnctl {args} failed ({proc.returncode}):\n{proc.stdout}\n"
@@ -71,9 +71,9 @@ def test_tensorboard_events_are_readable(default_run):
                                                            "scalars": 0, "tensors": 0})
     acc.Reload()
     tags = acc.Tags()
-    for tag in ("reward/x", "reward/y", "error_m/x", "in_target", "decision_us"):
+    for tag in ("env_reward/x", "env_reward/y", "error_m/x", "in_target", "decision_us"):
         assert tag in tags["scalars"], tag
-    assert len(acc.Scalars("reward/x")) == 110
+    assert len(acc.Scalars("env_reward/x")) == 110
     assert any(t.startswith("weights/") for t in tags["histograms"])
     assert "spike_raster" in tags["images"]
     assert "config/text_summary" in tags["tensors"]
@@ -177,7 +177,7 @@ def test_optional_fields_keep_their_type():
 def test_sigterm_saves_then_resume_equals_uninterrupted(tmp_path):
     args = ["steps=1500", "progress=none", "checkpoint_every=100", "plots=false",
             "plant.turbulence_rate_hz=1.0", "seed=3"]
-    proc = subprocess.Popen([sys.executable, "-m", "snnctl.cli.app", *args, "hydra.run.dir=cut"],
+    proc = subprocess.Popen([sys.executable, "-m", "snnctl.cli", *args, "hydra.run.dir=cut"],
                             cwd=tmp_path, env=ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     ckpt = tmp_path / "cut" / "checkpoint.pt"

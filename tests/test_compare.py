@@ -42,8 +42,6 @@ STEPS = 400
 """Steps per fixture run (8 s at 50 Hz): the evaluation window (last half) holds 200 samples."""
 NPERSEG = 128
 """Welch segment of the fixture runs (their evaluation window is shorter than the default)."""
-SHORT_NPERSEG = 8
-"""The Welch segment of the short runs that only feed the file-format tests."""
 SEEDS = (0, 1, 2)
 TURBULENCE_HZ = (0.0, 0.5)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -51,17 +49,17 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 def simulate(seed: int, turbulence_hz: float, steps: int) -> dict[str, np.ndarray]:
     """The trajectory of a run of the reference policy (the runner's, in a folder of its own;
-    shorter than the metrics' window: scored as incomplete)."""
+    at least as long as the metrics' window needs)."""
     with tempfile.TemporaryDirectory() as d:
-        return write_run(Path(d) / "run", seed, turbulence_hz, steps, nperseg=SHORT_NPERSEG)
+        return write_run(Path(d) / "run", seed, turbulence_hz, max(steps, 2 * NPERSEG))
 
 
 def write_run(run_dir: Path, seed: int, turbulence_hz: float, steps: int = STEPS,
-              completed: bool = True, nperseg: int = NPERSEG) -> dict[str, np.ndarray]:
+              completed: bool = True) -> dict[str, np.ndarray]:
     """A run folder of the reference policy (the runner's: trajectory.csv, metrics.json) and
     the .hydra/overrides.yaml a sweep's job has; returns its trajectory."""
     spec = RunSpec(seed=seed, steps=steps, plant=PlantParams(turbulence_rate_hz=turbulence_hz),
-                   controller="region_policy", metrics=MetricsParams(nperseg=nperseg),
+                   controller="region_policy", metrics=MetricsParams(nperseg=NPERSEG),
                    checkpoint_every=0, tb_every=0, tb_scalar_every=0, progress="none",
                    plots=False)
     session.run(spec, run_dir)

@@ -31,6 +31,7 @@ import torch
 from snntorch.import_nir import _nir_to_snntorch_module
 
 from snnctl import __version__
+from snnctl.cli import export as export_cli
 from snnctl.cli.schemas import preset
 from snnctl.experiments import export
 from snnctl.metrics import MetricsParams
@@ -355,7 +356,7 @@ def test_a_folder_without_a_bdm_snn_checkpoint_is_named(tmp_path):
                           metrics=METRICS, checkpoint_every=0, progress="none", plots=False,
                           tb_every=0, tb_scalar_every=0)
     runner.run(spec, tmp_path / "policy_run")
-    with pytest.raises(ValueError, match=r"policy_run.*'region_policy'.*not a BDM-SNN"):
+    with pytest.raises(ValueError, match=r"policy_run.*'region_policy'.*not controller=bdm_snn"):
         export.export_run(tmp_path / "policy_run", tmp_path / "out.nir")
     assert not (tmp_path / "out.nir").exists()
 
@@ -371,12 +372,12 @@ def test_unwritable_output_is_named_and_existing_output_needs_force(trained, tmp
     with pytest.raises(ValueError, match="c.nir already exists.*--force"):
         export.export_run(run, out)
     assert out.read_text() == "keep me"
-    assert export.main([str(run), "--out", str(out)]) == 2
+    assert export_cli.main([str(run), "--out", str(out)]) == 2
     assert "already exists" in capsys.readouterr().err
-    assert export.main([str(run), "--out", str(out), "--force"]) == 0
+    assert export_cli.main([str(run), "--out", str(out), "--force"]) == 0
     assert "wrote" in capsys.readouterr().out
     assert nir.read(out).metadata["format"] == export.EXPORT_FORMAT
-    assert export.main([str(tmp_path / "missing_run"), "--out", str(tmp_path / "d.nir")]) == 2
+    assert export_cli.main([str(tmp_path / "missing_run"), "--out", str(tmp_path / "d.nir")]) == 2
     assert "missing_run" in capsys.readouterr().err
 
 

@@ -8,10 +8,12 @@ import json
 
 import numpy as np
 import pytest
+from conftest import register_snn_wrapper
 from test_runner import _Interrupter
 
 from snnctl.cli.schemas import preset
 from snnctl.envs import BallOnPlateVectorEnv, DecisionParams, PlantParams
+from snnctl.envs.cartpole import CartPoleEnvParams
 from snnctl.plants.cartpole import COLUMNS as CARTPOLE_COLUMNS
 from snnctl.plants.cartpole import episode_ends
 from snnctl.runfiles import read_trajectory_csv
@@ -51,14 +53,15 @@ def test_solved_at_episode_is_the_first_window_at_the_level():
 
 
 def test_episode_returns_of_interleaved_envs_in_the_order_they_ended():
-    traj = {"reward": np.ones(7), "done": np.array([0, 0, 1, 0, 1, 1, 0], bool),
+    traj = {"env_reward": np.ones(7), "done": np.array([0, 0, 1, 0, 1, 1, 0], bool),
             "env": np.array([0, 1, 0, 1, 1, 0, 1])}
     returns, rows = episode_ends(traj)
     assert rows.tolist() == [2, 4, 5] and returns.tolist() == [2.0, 3.0, 1.0]
 
 
 def _cartpole_spec(**changes):
-    base = runner.RunSpec(seed=3, steps=20000, episodes=25, task=CartPoleParams(),
+    base = runner.RunSpec(seed=3, steps=20000, episodes=25, plant_kind="cartpole",
+                          plant=CartPoleEnvParams(), task=CartPoleParams(),
                           controller="bdm_snn", controller_config=BDMSNNConfig(),
                           checkpoint_every=200, progress="none", plots=True, tb_every=0,
                           tb_scalar_every=0)
@@ -90,14 +93,12 @@ def test_the_bdm_snn_learns_to_balance_the_cartpole(tmp_path):
     assert first < 40 and last > 100 and last > 4 * first, (first, last)
 
 
-def _interrupting_snn(spec, run_dir):
-    from snnctl.controllers.bdm_snn import BDMSNNController
-    return _Interrupter(BDMSNNController(spec.plant, spec.task, BDMSNNConfig(), seed=spec.seed),
-                        at=333)
+def _interrupting_snn(controller, spec):
+    return _Interrupter(controller, at=333)
 
 
 def test_a_cartpole_run_interrupted_and_resumed_equals_an_uninterrupted_one(tmp_path):
-    runner.register_controller("interrupting", _interrupting_snn)
+    register_snn_wrapper("interrupting", _interrupting_snn)
     _Interrupter.fired = False
     with pytest.raises(runner.RunInterrupted):
         runner.run(_cartpole_spec(controller="interrupting", plots=False), tmp_path / "cut")
@@ -112,7 +113,7 @@ def test_a_cartpole_run_interrupted_and_resumed_equals_an_uninterrupted_one(tmp_
 
 
 def test_plate_only_controllers_refuse_cartpole(tmp_path):
-    with pytest.raises(ValueError, match="lqr.*plate only"):
+    with pytest.raises(ValueError, match="lqr.*runs on the plant kinds \\['plate'\\]"):
         runner.run(_cartpole_spec(controller="lqr", controller_config=None), tmp_path / "x")
 
 
@@ -141,10 +142,13 @@ def test_the_ball_and_beam_is_the_plate_on_one_axis():
 
 
 def test_one_bdm_snn_learns_the_ball_and_beam(tmp_path):
-    spec = runner.RunSpec(seed=2, steps=3000, plant=PlantParams(axes=1, init_pos_min_m=0.05),
+    spec = runner.RunSpec(seed=2, steps=3000, plant_kind="beam",
+                          plant=PlantParams(axes=1, init_pos_min_m=0.05),
                           task=DecisionParams(), controller="bdm_snn",
                           controller_config=BDMSNNConfig(), checkpoint_every=0,
                           progress="none", plots=False, tb_every=0, tb_scalar_every=0)
     m = runner.run(spec, tmp_path / "beam")
     assert m["time_to_target_s"] is not None and m["time_in_target_frac"] > 0.8
-    assert m["std_error_y_m"] == 0
+    assert "std_error_y_m" not in m                 # one axis: no y metrics
+    traj = read_trajectory_csv(tmp_path / "beam" / "trajectory.csv")
+    assert not any("_y" in c for c in traj) and "state_x" in traj

@@ -91,10 +91,10 @@ def test_the_plot_worker_draws_the_same_figures_as_the_process(tmp_path):
     here = _plate_run_folder(tmp_path, "here")
     from snnctl.plants.plate_figures import FIGURE_FILES
 
-    worker = PlotWorker()
+    worker = PlotWorker("plate")
     proc = worker._proc
-    worker.submit(PlotJob("plot_run", {"run_dir": str(by_worker), "params": PARAMS.to_dict(),
-                                       "label": "lqr"}, needs_metrics=False))
+    worker.submit(PlotJob("plate", {"run_dir": str(by_worker), "params": PARAMS.to_dict(),
+                                    "label": "lqr"}, needs_metrics=False))
     worker.wait()
     assert proc is not None and proc.returncode == 0    # the worker drew, not the fallback
     plot_run(here)                                  # params and label from metrics.json
@@ -111,8 +111,8 @@ def test_a_failed_plot_job_is_an_error_that_names_the_run(tmp_path):
     from snnctl.runs.plot_worker import PlotJob, PlotWorker
 
     missing = tmp_path / "no_such_run"
-    worker = PlotWorker()
-    worker.submit(PlotJob("plot_run", {"run_dir": str(missing)}, needs_metrics=False))
+    worker = PlotWorker("plate")
+    worker.submit(PlotJob("plate", {"run_dir": str(missing)}, needs_metrics=False))
     with pytest.raises(RuntimeError, match="no_such_run") as err:
         worker.wait()
     assert "trajectory.csv" in str(err.value)       # the worker's own error is in the message
@@ -126,45 +126,46 @@ def test_without_a_worker_the_job_runs_in_process_and_a_closed_worker_exits(tmp_
 
     from snnctl.runs.plot_worker import PlotJob, PlotWorker, run_plot_job
 
-    with PlotWorker() as idle:                      # left without a job: stopped at once
+    with PlotWorker("plate") as idle:               # left without a job: stopped at once
         proc = idle._proc
         assert proc is not None and proc.poll() is None
     assert proc.returncode is not None
     monkeypatch.setattr(sys, "executable", str(tmp_path / "no_python_here"))
     run = _plate_run_folder(tmp_path)
-    worker = PlotWorker()                           # cannot start: the job runs here
-    worker.submit(PlotJob("plot_run", {"run_dir": str(run)}, needs_metrics=False))
+    worker = PlotWorker("plate")                    # cannot start: the job runs here
+    worker.submit(PlotJob("plate", {"run_dir": str(run)}, needs_metrics=False))
     worker.wait()
     assert len(list((run / "plots").glob("*.png"))) == 5    # (the five FIGURE_FILES)
     serial = _plate_run_folder(tmp_path, "serial")
-    unstarted = PlotWorker(start=False)             # a real plate's: no process, drawn here
+    unstarted = PlotWorker("plate", start=False)    # a real plate's: no process, drawn here
     assert unstarted._proc is None
-    unstarted.submit(PlotJob("plot_run", {"run_dir": str(serial)}, needs_metrics=False))
+    unstarted.submit(PlotJob("plate", {"run_dir": str(serial)}, needs_metrics=False))
     unstarted.wait()
     assert len(list((serial / "plots").glob("*.png"))) == 5
-    with pytest.raises(ValueError, match="'plot_everything' is unknown; allowed"):
-        run_plot_job("plot_everything", {})
+    with pytest.raises(ValueError, match="plant.kind='nothing' is unknown; allowed"):
+        run_plot_job(PlotJob("nothing", {}, needs_metrics=False))
 
 
 def test_a_run_that_fails_stops_its_plot_worker(tmp_path, monkeypatch):
     """A run whose env cannot be made leaves no plot worker behind."""
     import pytest
 
+    from snnctl.plants.plate import PlatePlant
     from snnctl.runs import session as runner
     from snnctl.spec import RunSpec
 
     started = []
 
     class Recorded(runner.PlotWorker):
-        def __init__(self, **kwargs):
-            super().__init__(**kwargs)
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
             started.append(self._proc)
 
-    def no_env(spec, run_dir):
+    def no_env(self, run_dir):
         raise OSError("no plate here")
 
     monkeypatch.setattr(runner, "PlotWorker", Recorded)
-    monkeypatch.setattr(runner, "make_env", no_env)
+    monkeypatch.setattr(PlatePlant, "make_env", no_env)
     with pytest.raises(OSError, match="no plate here"):
         runner.run(RunSpec(controller="lqr", steps=1200, progress="none"), tmp_path / "run")
     assert len(started) == 1 and started[0] is not None

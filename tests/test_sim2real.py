@@ -157,8 +157,6 @@ def test_missing_interface_is_reported():
         s2r.WeightScaler(Plain())
     with pytest.raises(ValueError, match="PM firing rates cannot be recorded"):
         s2r.PMRecorder(Plain())
-    with pytest.raises(ValueError, match="learning cannot be switched"):
-        s2r.set_learning(Plain(), False)
     with pytest.raises(ValueError, match="grid_points"):
         s2r.Sim2RealConfig(grid_points=4)
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-MODULE = ROOT / "snnctl" / "envs" / "params.py"
+MODULE = ROOT / "snnctl" / "physics" / "params.py"
 """The module copied (the plant's parameters; standard library only, so mypy checks the
 copy in seconds without a cache)."""
 FUTURE_IMPORT = "from __future__ import annotations\n"
@@ -38,7 +38,7 @@ def _project_copy(dest: Path, *, unused_import: bool = False,
     import and/or a function returning the wrong type put in when asked."""
     dest.mkdir()
     shutil.copy(ROOT / "pyproject.toml", dest / "pyproject.toml")
-    for pkg in ("snnctl", "snnctl.baselines"):
+    for pkg in ("snnctl",):
         (dest / pkg).mkdir()
         (dest / pkg / "__init__.py").write_text('"""A copy for the static checks\' test."""\n')
     text = MODULE.read_text(encoding="utf-8")

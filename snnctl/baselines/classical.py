@@ -4,7 +4,7 @@ Both act per axis on the controller's observation (measured position, observed v
 batch-first, with no Python loop over plates, and return tilt commands as a fraction of
 ``max_tilt_rad`` clipped to [-1, 1].
 
-**Linearised plant** (per axis, ``shared/spec/plant.md``): with the drive gain
+**Linearised plant** (per axis, ``docs/reference/physics.md``): with the drive gain
 ``b = g/(1+kappa)`` (rad -> m/s^2), viscous loss ``c_v``, servo lag ``tau`` and a command that
 takes effect ``d = delay_steps`` control periods after it was sent::
 

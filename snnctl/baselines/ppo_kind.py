@@ -75,11 +75,11 @@ class PPOKind(ControllerKind):
 
     def check(self, spec: RunSpec) -> None:
         super().check(spec)
-        if spec.ppo is None:
-            raise ValueError("controller=ppo needs its ppo config (the ppo group)")
         if spec.train.steps > 0:
             raise ValueError(f"train.steps={spec.train.steps}: PPO trains by its own budget, "
                              f"ppo.total_timesteps")
+        if spec.ppo is None:
+            raise ValueError("controller=ppo needs its ppo config (the ppo group)")
 
     def build(self, spec: RunSpec, run_dir: Path | None) -> Controller:
         """Train PPO on the run's plant into ``run_dir`` (or take the cached model of the same

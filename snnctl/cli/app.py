@@ -16,8 +16,12 @@ naming the field. The library receives typed objects (:class:`snnctl.runs.sessio
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import io
 import logging
 import os
+import re
 import shutil
 import sys
 import threading
@@ -36,6 +40,7 @@ from snnctl.cli.schemas import (
     build_spec,
     container,
     register_schemas,
+    run_schema,
     typed,
 )
 from snnctl.experiments.compare import compare
@@ -55,6 +60,7 @@ def _job(cfg: Any) -> int:
     fresh = _holds_only(run_dir, start_files) and _empty_or_missing(
         run_dir / f"{hydra_cfg.job.name}.log")
     try:
+        check_keys(cfg)
         if cfg.resume:
             metrics = session.resume(cfg.resume)
             run_dir = checkpoint_path(cfg.resume).parent
@@ -79,6 +85,17 @@ def _job(cfg: Any) -> int:
           f"{metrics.get('seed')} done in {run_dir}: "
           + ", ".join(f"{k}={_fmt(v)}" for k, v in summary.items()))
     return 0
+
+
+def check_keys(cfg: Any) -> None:
+    """Refuse a top-level key the schema does not have (``+stepz=100`` adds one without
+    Hydra's check): ``ValueError`` naming it and the closest known key."""
+    known = {f.name for f in dataclasses.fields(RUN_SCHEMA)} | {"hydra"}
+    for key in cfg:
+        if key not in known:
+            close = difflib.get_close_matches(str(key), sorted(known), n=1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            raise ValueError(f"{key}= is not a key of snnctl's config{hint}; see snnctl --help")
 
 
 def _learning_curve_job(cfg: Any, hydra_cfg: Any, run_dir: Path) -> int:
@@ -135,21 +152,68 @@ def _fmt(v: Any) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
+RUN_SCHEMA = run_schema()
+"""The top-level keys' schema (:func:`snnctl.cli.schemas.run_schema`)."""
+EXIT_USAGE = 2
+"""Exit status of a run that could not start: a bad config value, key, file or port."""
+HYDRA_NOISE = ("Set the environment variable HYDRA_FULL_ERROR", "full_key:", "object_type=",
+               "reference_type=", "Traceback", "See https://hydra.cc")
+"""Lines of Hydra's error reports left out of the one line snnctl prints."""
+
+
+def hydra_error_line(text: str) -> str:
+    """Hydra's multi-line report of a config it could not compose as one line (the known
+    ways it says so made plain: an unknown key, an unknown option)."""
+    lines = [ln.strip() for ln in text.splitlines()
+             if ln.strip() and not any(ln.strip().startswith(n) for n in HYDRA_NOISE)]
+    joined = " ".join(lines)
+    option = re.search(r"Could not find '([^'/]+)/([^']+)'.*?Available options in '[^']+': "
+                       r"(.*?) Config search path", joined)
+    if option:
+        group, name, allowed = option.groups()
+        return (f"{group}={name} is not an option of {group}; allowed: "
+                f"{', '.join(allowed.split())}")
+    unknown = re.search(r"Key '([^']+)' (?:is )?not in '(\w+)'", joined)
+    if unknown:
+        return (f"{unknown.group(1)}=... is not a key of snnctl's config "
+                f"(see snnctl --help, or snnctl --cfg job for every key)")
+    return joined
+
+
 def main() -> bool:
     """``snnctl`` in this process. Exits with the first failed job's code; returns True when
-    one single (not multirun) job ran and succeeded."""
+    one single (not multirun) job ran and succeeded. While Hydra composes the config its
+    error output is held: a config it cannot compose ends in one line and exit status 2; once
+    a job starts, what it held is passed on."""
     register_schemas()
     exit_codes: list[int] = []
     single: list[bool] = []
+    real, held = sys.stderr, io.StringIO()
+
+    def release() -> None:
+        if sys.stderr is held:
+            sys.stderr = real
+            real.write(held.getvalue())
 
     @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
     def _app(cfg) -> int:
+        release()
         single.append(HydraConfig.get().mode == RunMode.RUN)
         code = _job(cfg)
         exit_codes.append(code)
         return code
 
-    _app()
+    sys.stderr = held
+    try:
+        _app()
+    except SystemExit as exc:
+        if sys.stderr is held and exc.code not in (0, None):   # no job started: a bad config
+            sys.stderr = real
+            print(f"snnctl: error: {hydra_error_line(held.getvalue())}", file=real)
+            sys.exit(EXIT_USAGE)
+        raise
+    finally:
+        release()
     bad = [c for c in exit_codes if c]
     if bad:
         sys.exit(bad[0])
@@ -185,5 +249,6 @@ class CompareOnMultirunEnd(Callback):
 
     def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
         sweep_dir = Path(config.hydra.sweep.dir)
-        compare([sweep_dir], sweep_dir / self.out, group_by=self.group_by)
+        command = " ".join(["snnctl", "-m", *config.hydra.overrides.task])
+        compare([sweep_dir], sweep_dir / self.out, group_by=self.group_by, command=command)
         print(f"snnctl: comparison report written to {sweep_dir / self.out}")

@@ -92,38 +92,75 @@ def plant_from_args(args: argparse.Namespace) -> PlantParams:
     return base.replace(**changes)
 
 
+DESCRIPTION = (
+    "A simulated plate that speaks the serial protocol (v1, revision 1.1) on a pseudo-terminal, "
+    "so that `snnctl mode=serial serial.url=/dev/pts/N` runs against it exactly as against a "
+    "real rig. It prints the terminal's path (/dev/pts/N) as its first line on stdout, then "
+    "runs the project's plant physics with its own parameters (a reality gap if they differ "
+    "from the host's) until it is signalled or --exit-after-s passes. Faults can be injected "
+    "into the lines it sends.")
+"""``snnctl-emulator --help``'s description."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="snnctl-emulator", description=__doc__.split("\n")[0])
-    p.add_argument("--mode", choices=MODES, default="lockstep")
-    p.add_argument("--seed", type=int, default=0)
+    p = argparse.ArgumentParser(prog="snnctl-emulator", description=DESCRIPTION)
+    p.add_argument("--mode", choices=MODES, default="lockstep",
+                   help="lockstep: one POS answers each CMD (deterministic, as fast as the "
+                        "host); realtime: a POS every control period of wall time, as a real "
+                        "plate streams (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the plant's random streams and, separately, of the faults "
+                        "(default: %(default)s)")
     g = p.add_argument_group("plant (the reality gap)")
     g.add_argument("--plant", action="append", metavar="NAME=VALUE",
                    help="any PlantParams field, repeatable (e.g. --plant servo_tau_s=0.05)")
-    g.add_argument("--delay-steps", type=int, default=None)
+    g.add_argument("--delay-steps", type=int, default=None,
+                   help="command delay in control periods (default: the plant's)")
     g.add_argument("--friction-scale", type=float, default=1.0,
-                   help="multiplies viscous_friction and rolling_resistance")
-    g.add_argument("--noise-scale", type=float, default=1.0, help="multiplies pos_noise_std_m")
-    g.add_argument("--inertia-factor", type=float, default=None)
-    g.add_argument("--init-pos", type=float, nargs=2, default=None, metavar=("X_M", "Y_M"))
-    g.add_argument("--walls", action="store_true", help="real-rig mode: walls at the edge")
-    g.add_argument("--respawn-s", type=float, default=1.0)
-    f = p.add_argument_group("fault injection")
-    f.add_argument("--corrupt-rate", type=float, default=0.0)
-    f.add_argument("--drop-rate", type=float, default=0.0)
+                   help="multiplies viscous_friction and rolling_resistance (default: 1)")
+    g.add_argument("--noise-scale", type=float, default=1.0,
+                   help="multiplies pos_noise_std_m (default: 1)")
+    g.add_argument("--inertia-factor", type=float, default=None,
+                   help="the ball's inertia factor kappa: 0.4 solid, 0.67 hollow (default: "
+                        "the plant's)")
+    g.add_argument("--init-pos", type=float, nargs=2, default=None, metavar=("X_M", "Y_M"),
+                   help="the ball's start, m (default: random, as the plant draws it)")
+    g.add_argument("--walls", action="store_true",
+                   help="real-rig mode: walls at the edge (the ball bounces back)")
+    g.add_argument("--respawn-s", type=float, default=1.0,
+                   help="plate time after the ball left the plate until it is put back, s "
+                        "(default: %(default)s)")
+    f = p.add_argument_group("fault injection (on the lines the emulator sends)")
+    f.add_argument("--corrupt-rate", type=float, default=0.0,
+                   help="probability that a line (or a burst) is corrupted (default: 0)")
+    f.add_argument("--drop-rate", type=float, default=0.0,
+                   help="probability that a line (or a burst) is dropped (default: 0)")
     f.add_argument("--burst-len", type=int, default=1,
-                   help="a fault repeats for this many consecutive lines")
+                   help="a fault repeats for this many consecutive lines (default: 1)")
     f.add_argument("--fault-max-consecutive", type=int, default=0,
                    help="at most this many faulted lines in a row (0: no limit)")
-    f.add_argument("--latency-s", type=float, default=0.0)
-    f.add_argument("--jitter-s", type=float, default=0.0)
-    f.add_argument("--stall-after", type=int, default=-1)
-    f.add_argument("--stall-s", type=float, default=0.0)
-    f.add_argument("--disconnect-after", type=int, default=-1)
-    f.add_argument("--touch-loss-after", type=int, default=-1)
-    f.add_argument("--touch-loss-frames", type=int, default=0)
-    p.add_argument("--watchdog-s", type=float, default=WATCHDOG_S)
-    p.add_argument("--firmware-id", default=FIRMWARE_ID)
-    p.add_argument("--log", default=None, help="JSON Lines event log (every command received)")
+    f.add_argument("--latency-s", type=float, default=0.0,
+                   help="extra delay before each line, s (default: 0)")
+    f.add_argument("--jitter-s", type=float, default=0.0,
+                   help="plus a uniform random delay up to this, s (default: 0)")
+    f.add_argument("--stall-after", type=int, default=-1,
+                   help="after this many POS lines nothing passes for --stall-s (-1: never)")
+    f.add_argument("--stall-s", type=float, default=0.0, help="the stall's length, s")
+    f.add_argument("--disconnect-after", type=int, default=-1,
+                   help="after this many POS lines close the terminal and exit with status "
+                        f"{EXIT_DISCONNECT} (-1: never)")
+    f.add_argument("--touch-loss-after", type=int, default=-1,
+                   help="the first POS line that reports touch = 0 (-1: never)")
+    f.add_argument("--touch-loss-frames", type=int, default=0,
+                   help="how many POS lines report touch = 0 from then on")
+    p.add_argument("--watchdog-s", type=float, default=WATCHDOG_S,
+                   help="no CMD for this long (wall time) and the plate levels itself, s "
+                        "(default: %(default)s)")
+    p.add_argument("--firmware-id", default=FIRMWARE_ID,
+                   help="the name HELLO answers with (default: %(default)s)")
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="append a JSON Lines event log here (every line received and sent, "
+                        "every fault injected)")
     p.add_argument("--exit-after-s", type=float, default=0.0,
                    help="exit after this many seconds of wall time (0: run until signalled)")
     return p

@@ -15,17 +15,18 @@ own and raise ``ValueError`` naming the field.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import functools
 import types
 import typing
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import OmegaConf
 
 from snnctl.baselines.ppo_config import PPOConfig
+from snnctl.cli import CONF_DIR
 from snnctl.controllers.base import CONTROLLERS
 from snnctl.experiments.curves import LearningCurveSpec
 from snnctl.hardware.config import SerialConfig
@@ -34,8 +35,6 @@ from snnctl.plants.base import PLANTS
 from snnctl.spec import RunSpec, TrainingSpec
 from snnctl.tasks import TASKS, task_kind
 
-CONF_DIR = Path(__file__).resolve().parent.parent / "conf"
-"""The Hydra config directory (``snnctl/conf/``, package data)."""
 SCHEMA_GROUP = "schema"
 """The ConfigStore group holding the schemas (``schema/<group>/<kind>``)."""
 DEFAULT_KIND = {"plant": "plate", "task": "plate"}
@@ -209,7 +208,14 @@ def _is_tuple_type(tp: Any) -> bool:
 
 
 def typed(group: str, cls: type, values: dict[str, Any]) -> Any:
-    """``cls(**values)`` with lists turned into tuples; errors name the config path."""
+    """``cls(**values)`` with lists turned into tuples; errors name the config path (an
+    unknown field: with the closest known one)."""
+    fields = [f.name for f in dataclasses.fields(cls) if f.init]
+    for key in values:
+        if key not in fields:
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f"did you mean {close[0]}?" if close else f"allowed: {fields}"
+            raise ValueError(f"{group}: {key!r} is not a field of {cls.__name__}; {hint}")
     hints = typing.get_type_hints(cls)
     kwargs = {k: tuple(v) if isinstance(v, list) and _is_tuple_type(hints.get(k)) else v
               for k, v in values.items()}
@@ -275,14 +281,22 @@ def build_spec(cfg: Any, config_text: str = "") -> RunSpec:
         raise ValueError(f"run: {exc}") from None
 
 
+def _controller_preset(values: dict[str, Any]) -> Any:
+    name, config = _controller_config(values)
+    if config is None:
+        with_one = [n for n in CONTROLLERS if CONTROLLERS.get(n).config_type is not None]
+        raise ValueError(f"controller {name!r} has no config dataclass; those with one: "
+                         f"{with_one}")
+    return config
+
+
 def preset(group: str, name: str) -> Any:
     """The typed object of the config ``conf/<group>/<name>.yaml`` (its own values over the
     dataclass defaults of its kind; interpolations of other groups are left to their
     defaults): what ``<group>=<name>`` gives on the command line, for benchmarks and tests.
     For the ``controller`` group: the config dataclass of the controller it names."""
     builders: dict[str, Callable[[dict[str, Any]], Any]] = {
-        "plant": lambda v: _plant(v)[1], "task": _task,
-        "controller": lambda v: _controller_config(v)[1]}
+        "plant": lambda v: _plant(v)[1], "task": _task, "controller": _controller_preset}
     for g, (cls, _) in NODES.items():
         builders[g] = functools.partial(typed, g, cls)
     if group not in builders:

@@ -205,14 +205,29 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+FILE_MODE = 0o666
+"""The mode a new file is created with before the user's umask applies (``open``'s)."""
+TEMP_SUFFIX = ".tmp"
+"""Suffix of the temporary file an atomic write renames into place."""
+
+
+def file_mode() -> int:
+    """The mode new files get here: :data:`FILE_MODE` less the process's umask (so outputs
+    are as readable to the user's group as any file the user makes)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return FILE_MODE & ~mask
+
+
 def _atomic(path: PathLike, write: Callable[[Any], Any]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TEMP_SUFFIX, dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
+            os.fchmod(f.fileno(), file_mode())   # (mkstemp's 0600 would hide it from the group)
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:

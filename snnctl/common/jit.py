@@ -18,6 +18,7 @@ import logging
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
@@ -80,12 +81,52 @@ def _is_cached(dispatcher: Any) -> bool:
         return False
 
 
+@dataclass
+class _Phase:
+    """A block in which kernels are compiled together and announced once."""
+
+    what: str = ""
+    active: bool = False
+    said: bool = False
+    """The first compilation of the block was announced."""
+
+
+_PHASE = _Phase()
+
+
+@contextlib.contextmanager
+def compile_phase(what: str) -> Iterator[None]:
+    """Within the block, kernels that must be compiled are announced once (a line before the
+    first compiles: ``what`` is being compiled; a line after the block: how long it took),
+    not group by group. Nothing is said when every kernel comes from numba's cache."""
+    if _PHASE.active:
+        yield
+        return
+    _PHASE.what, _PHASE.active, _PHASE.said = what, True, False
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        if _PHASE.said:
+            log.info("numba: %s compiled in %.1f s (cached: the next run loads them)", what,
+                     time.perf_counter() - t0)
+        _PHASE.active = _PHASE.said = False
+
+
 @contextlib.contextmanager
 def compiling(what: str, dispatchers: Iterable[Any]) -> Iterator[None]:
     """Around the first call of the kernels ``dispatchers``: when any of them is neither in
     memory nor in numba's cache, the log says that ``what`` is being compiled before the
-    block, and how long it took after it."""
+    block, and how long it took after it (inside :func:`compile_phase`: once, for the
+    phase)."""
     missing = _numba is not None and any(not _is_cached(d) for d in dispatchers)
+    if missing and _PHASE.active:
+        if not _PHASE.said:
+            _PHASE.said = True
+            log.info("numba: compiling %s (the first run after an install; about 30-60 s, "
+                     "cached after)", _PHASE.what)
+        yield
+        return
     if missing:
         log.info("numba: compiling %s (first use after an install, about 10-30 s; cached "
                  "after)", what)

@@ -106,6 +106,12 @@ class ControllerKind:
         :attr:`own_trainer`."""
         raise NotImplementedError(f"controller={self.name} is trained in the closed loop")
 
+    def warm_up(self, controller: Controller, obs: np.ndarray, env_reward: np.ndarray) -> None:
+        """Compile (or load from numba's cache) what its decisions and learning run, on a copy
+        of ``controller`` that decides on ``obs`` (one observation) and learns from
+        ``env_reward`` ((1, N)), so that no timed decision includes it; the controller
+        itself is left as it is (default: nothing to compile)."""
+
     def is_learning(self, controller: Controller) -> bool:
         """Its online learning is on (default: it has none)."""
         return False

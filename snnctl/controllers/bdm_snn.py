@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
+from copy import deepcopy
 from pathlib import Path
 from typing import Any, ClassVar, cast
 
@@ -37,6 +38,9 @@ from snnctl.snn.structure import Decision
 from snnctl.spec import RunSpec
 from snnctl.tasks import Task, make_task
 
+WARM_UP_DECISIONS = 2
+"""Decisions of the warm-up copy: the second delivers the first's reward (every kernel of a
+decision and of learning then ran once)."""
 RUN_ONLY_FIELDS = ("backend", "learn")
 """Config fields that say how the networks run, not what they are: a checkpoint loads into a
 controller whose value differs (``learn=false`` evaluates frozen weights)."""
@@ -431,6 +435,14 @@ class BDMSNNKind(ControllerKind):
                                ) -> tuple[RunSpec, list[str]]:
         config, differ = checkpoint_config(state, spec.controller_config)
         return dataclasses.replace(spec, controller_config=config), differ
+
+    def warm_up(self, controller: Controller, obs: np.ndarray, env_reward: np.ndarray) -> None:
+        copy = deepcopy(cast(BDMSNNController, controller))
+        copy.record_raster = False
+        batch = np.asarray(obs)[None]
+        for _ in range(WARM_UP_DECISIONS * copy.decision_period_steps):
+            copy.predict(batch)
+            copy.observe(batch, env_reward, {"t_s": np.full(1, 1.0)}, np.zeros(1, bool))
 
     def learning_config(self, config: Any, flag: bool) -> Any:
         return config.replace(learn=bool(flag))

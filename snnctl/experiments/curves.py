@@ -429,6 +429,12 @@ def _fmt_stat(s: Any, scale: float = 1.0, digits: int = 3) -> str:
     return f"{s.mean * scale:.{digits}g} ± {s.ci_half * scale:.2g}"
 
 
+def _budget_text(budget_sets: Sequence[tuple[int, ...]]) -> str:
+    """The jobs' budgets in words: one list when every job has the same."""
+    texts = [", ".join(f"{b:,}" for b in budgets) for budgets in budget_sets]
+    return texts[0] if len(texts) == 1 else "; ".join(f"({t})" for t in texts)
+
+
 def markdown(jobs: Sequence[CurveJob], points: Sequence[CurvePoint],
              summaries: Sequence[CurveSummary], figure: Path | None,
              confidence: float) -> list[str]:
@@ -439,7 +445,8 @@ def markdown(jobs: Sequence[CurveJob], points: Sequence[CurvePoint],
     steps = sorted({j.budgets for j in jobs})
     lines = ["## Learning curves", "",
              f"Jobs (method × plate × training seed): {len(jobs)}. Evaluation seeds: {seeds}."
-             f" Budgets: {[list(b) for b in steps]}. Each point: per training seed the mean "
+             f" Budgets (training env steps): {_budget_text(steps)}. Each point: per training "
+             f"seed the mean "
              f"over its evaluation runs, then the mean over training seeds ± half width of "
              f"the {pct} Student-t interval (seeds k/N: training seeds with a value / "
              f"planned). Env steps: training environment steps summed over all training "

@@ -6,12 +6,12 @@ The runner needs :class:`SerialConfig`, :class:`SerialPlateEnv` and
 """
 
 from snnctl.hardware.config import RIG_PRESETS, TIMINGS, RigCalibration, SerialConfig
-from snnctl.hardware.link import PlateFaultError, PlateLink, SerialLinkError
+from snnctl.hardware.link import PlateFaultError, PlateLink, PortOpenError, SerialLinkError
 from snnctl.hardware.serial_env import SerialPlateEnv
 from snnctl.protocol import LinkStats, ParseError, Reject, encode, parse_line, try_parse
 
 __all__ = [
     "RIG_PRESETS", "TIMINGS", "RigCalibration", "SerialConfig", "LinkStats", "ParseError",
     "Reject", "encode", "parse_line", "try_parse", "PlateFaultError", "PlateLink",
-    "SerialLinkError", "SerialPlateEnv",
+    "PortOpenError", "SerialLinkError", "SerialPlateEnv",
 ]

@@ -133,7 +133,7 @@ RIG_PRESETS: dict[str, RigCalibration] = {
 
 @dataclass(frozen=True)
 class SerialConfig:
-    """How the host talks to a plate over a serial link (``shared/spec/protocol.md``)."""
+    """How the host talks to a plate over a serial link (``docs/reference/protocol.md``)."""
 
     url: str = "loop://"
     """Port URL for ``serial.serial_for_url``: ``/dev/ttyUSB0``, ``/dev/pts/N``,

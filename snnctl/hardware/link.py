@@ -1,4 +1,4 @@
-"""The host's end of the plate's serial protocol (``shared/spec/protocol.md``, revision 1.1):
+"""The host's end of the plate's serial protocol (``docs/reference/protocol.md``, revision 1.1):
 :class:`PlateLink` exchanges CMD / POS / LEVEL / HELLO lines on an open port, resends until
 the link timeout, counts every discarded line and gap; :class:`SerialLinkError` when the
 link is dead. :class:`snnctl.hardware.serial_env.SerialPlateEnv` runs episodes over it.
@@ -53,6 +53,15 @@ class SerialLinkError(RuntimeError):
         self.port = port
 
 
+class PortOpenError(ValueError):
+    """The serial port cannot be opened (no such device, no permission, a bad URL): the run
+    cannot start. A ``ValueError``, as every input that stops a run before it starts."""
+
+    def __init__(self, port: str, message: str):
+        super().__init__(f"serial port {port}: {message}")
+        self.port = port
+
+
 class PlateFaultError(SerialLinkError):
     """The plate reported ``ERR``."""
 
@@ -63,7 +72,7 @@ def _open_port(config: SerialConfig):
                                      timeout=config.read_timeout_s,
                                      write_timeout=WRITE_TIMEOUT_S)
     except (serial.SerialException, OSError, ValueError) as err:
-        raise SerialLinkError(config.url, f"cannot open: {err}") from err
+        raise PortOpenError(config.url, f"cannot open: {err}") from err
     return port
 
 

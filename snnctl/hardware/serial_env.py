@@ -5,7 +5,7 @@ The paper's "isomorphic I/O": the same observation and action spaces as
 (:mod:`snnctl.physics.observer`) and the same decision problem and reward
 (:mod:`snnctl.physics.decision`), so any controller runs unchanged. The port is opened with
 ``serial.serial_for_url(url)``: a device path, ``loop://``, ``socket://host:port`` or a
-pseudo-terminal. Faults are handled as ``shared/spec/protocol.md`` (revision 1.1) says:
+pseudo-terminal. Faults are handled as ``docs/reference/protocol.md`` (revision 1.1) says:
 
 * a malformed line is discarded and counted per reason (:class:`~.protocol.LinkStats`);
 * lock-step: no valid POS within ``read_timeout_s``: the CMD is sent again with the same seq
@@ -211,10 +211,12 @@ class SerialPlateEnv(gym.Env):
         return ((self.t_us - self.lost_since_us) % pr.T_US_MODULO) / US_PER_S
 
     def _abort(self) -> None:
-        """LEVEL and save what was recorded (on any error); the episode is over."""
+        """LEVEL and save what was recorded (on any error); the episode is over. A port that
+        never opened has recorded nothing: nothing is saved."""
         self.done = True
-        if self.link is not None:
-            self.link.level()
+        if self.link is None:
+            return
+        self.link.level()
         self._save_if_configured()
 
     def _resends(self) -> int:

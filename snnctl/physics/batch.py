@@ -180,6 +180,8 @@ class PlateBatch:
         """The period's per-axis reward (:func:`decision.axis_reward`) and ``failed``."""
         error = self.pos_meas - self.target
         reward = dp.axis_reward(self.prev_error, error, failed[:, None], self.decision)
+        if self.params.axes == 1:               # a ball-and-beam: the y axis is not controlled
+            reward[:, 1] = 0.0
         self.prev_error = error
         return reward, failed
 

@@ -1,6 +1,6 @@
 """The compiled kernels of the simulated plate: the physics step, the sensor and the observer.
 
-These are the one implementation of the plate's physics (``shared/spec/plant.md``; the model is
+These are the one implementation of the plate's physics (``docs/reference/physics.md``; the model is
 written out in :mod:`snnctl.physics.plant`): :func:`~snnctl.physics.plant.plant_step`,
 :func:`~snnctl.physics.plant.measure`, :func:`~snnctl.physics.observer.observer_update` and
 :meth:`~snnctl.physics.plant.NoiseStreams.next` call them, and

@@ -1,4 +1,4 @@
-"""Plant parameters of the simulated ball-on-plate (see ``shared/spec/plant.md``).
+"""Plant parameters of the simulated ball-on-plate (see ``docs/reference/physics.md``).
 
 Every physical constant of the simulator is a named field of the frozen dataclass
 :class:`PlantParams`; nothing in the physics code is a bare number. Zero turns a term off:

@@ -4,7 +4,7 @@ State and inputs are numpy arrays whose first dimension is the batch (``B`` plat
 last dimension of size 2 is the axis (x, y). The single env, the vector env and the plate
 emulator all call :func:`plant_step`; none copies it.
 
-Model (``shared/spec/plant.md``), per axis, on each physics sub-step ``dt`` (semi-implicit
+Model (``docs/reference/physics.md``), per axis, on each physics sub-step ``dt`` (semi-implicit
 Euler: velocity first, then position)::
 
     alpha      = servo angle + levelling offset + vibration

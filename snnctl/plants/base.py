@@ -56,6 +56,8 @@ class Plant:
     """One name per controlled axis (network of a spiking controller): the suffix of the
     trajectory columns a controller records per network (``state_x``); ``("",)`` for one
     unnamed network (``state``)."""
+    obs_dim: ClassVar[int] = 0
+    """Length of its env's observation."""
     episodic: ClassVar[bool] = False
     """Scored by its episodes' returns (CartPole), not by a position error."""
     columns: ClassVar[tuple[str, ...]] = ()
@@ -94,6 +96,10 @@ class Plant:
         return MetricsParams(**{**values, "fs_hz": 1.0 / plant.control_period_s})
 
     # --- one run -----------------------------------------------------------------------------
+    def warm_kernels(self) -> None:
+        """Compile (or load from numba's cache) the compiled kernels its env runs, before the
+        first timed step (default: none)."""
+
     def make_env(self, run_dir: Path | None) -> Any:
         """The run's env (Gymnasium API)."""
         raise NotImplementedError
@@ -105,6 +111,15 @@ class Plant:
     def controller_rewards(self, reward: float, info: Mapping[str, Any]) -> np.ndarray:
         """(1, N) what a controller's ``observe`` takes as this step's env rewards."""
         raise NotImplementedError
+
+    def zero_obs(self) -> np.ndarray:
+        """An observation of its env's shape, all zeros: for a controller's warm-up."""
+        return np.zeros(self.obs_dim, dtype=np.float32)
+
+    def zero_rewards(self) -> np.ndarray:
+        """(1, N) env rewards of nothing (what :meth:`controller_rewards` gives): for a
+        controller's warm-up."""
+        return np.zeros((1, len(self.axis_names)))
 
     def row(self, step: int, obs: np.ndarray, action: np.ndarray, obs_next: np.ndarray,
             reward: float, info: Mapping[str, Any], terminated: bool, truncated: bool

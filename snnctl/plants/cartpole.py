@@ -21,7 +21,7 @@ import numpy as np
 from snnctl.envs.cartpole import CartPoleEnvParams, make_cartpole
 from snnctl.plants.base import Plant, PlotJob
 from snnctl.spec import RunSpec
-from snnctl.tasks.cartpole import CartPoleParams, solved_at_episode
+from snnctl.tasks.cartpole import OBS_DIM, CartPoleParams, solved_at_episode
 
 COLUMNS = ("step", "x_m", "x_dot_m_s", "theta_rad", "theta_dot_rad_s", "action",
            "env_reward", "done", "decision_us", "episode", "failed")
@@ -40,6 +40,7 @@ class CartPolePlant(Plant):
     task_types: ClassVar[tuple[type, ...]] = (CartPoleParams,)
     modes: ClassVar[tuple[str, ...]] = ("sim",)
     axis_names: ClassVar[tuple[str, ...]] = ("",)
+    obs_dim: ClassVar[int] = OBS_DIM
     episodic: ClassVar[bool] = True
     columns: ClassVar[tuple[str, ...]] = COLUMNS
     metric_keys: ClassVar[tuple[str, ...]] = METRIC_KEYS

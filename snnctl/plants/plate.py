@@ -4,7 +4,8 @@ the same observation, action, reward and trajectory columns.
 
 Trajectory columns of a step (units in the names; ``<a>`` is each axis, x then y):
 
-* ``step``, ``t_s``: the step's index and the plant clock after it, s;
+* ``step``, ``t_s``: the step's index and the run's clock after it, ``(step + 1)`` control
+  periods, s (it runs on across episodes: each episode's own clock is the env's ``t_s``);
 * ``obs_<a>_m``, ``obs_v<a>_m_s``: the observation the controller acted on (measured
   position, observed velocity) before the step;
 * ``<a>_m``, ``v<a>_m_s``: the observation after the step; ``true_<a>_m``: the ball's true
@@ -21,7 +22,6 @@ Trajectory columns of a step (units in the names; ``<a>`` is each axis, x then y
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, ClassVar
@@ -30,11 +30,22 @@ import numpy as np
 
 from snnctl.envs.ball_on_plate import BallOnPlateEnv
 from snnctl.hardware.serial_env import SerialPlateEnv
-from snnctl.metrics import AXES, MetricsParams, compute_metrics, required_metric_keys
+from snnctl.metrics import (
+    AXES,
+    MetricsParams,
+    compute_metrics,
+    eval_window,
+    required_metric_keys,
+)
+from snnctl.physics.batch import BATCH_GROUP
+from snnctl.physics.compiled import kernels_ready
 from snnctl.physics.decision import DecisionParams
+from snnctl.physics.observer import OBSERVER_GROUP
 from snnctl.physics.params import PlantParams
+from snnctl.physics.plant import PLANT_GROUP
 from snnctl.plants.base import Plant, PlotJob
 from snnctl.spec import RunSpec
+from snnctl.tasks.plate import OBS_DIM
 
 SERIAL_RECORD_FILE = "serial_record.json"
 """Where a serial run's link record is saved (on close and on a fatal link error)."""
@@ -86,6 +97,7 @@ class PlatePlant(Plant):
     task_types: ClassVar[tuple[type, ...]] = (DecisionParams,)
     modes: ClassVar[tuple[str, ...]] = tuple(ENVS)
     axis_names: ClassVar[tuple[str, ...]] = AXES
+    obs_dim: ClassVar[int] = OBS_DIM
     columns: ClassVar[tuple[str, ...]] = TRAJECTORY_COLUMNS
     metric_keys: ClassVar[tuple[str, ...]] = required_metric_keys(AXES)
     plant_axes: ClassVar[int] = 2
@@ -108,7 +120,8 @@ class PlatePlant(Plant):
             raise ValueError(f"plant.axes={spec.plant.axes}: the {cls.name} plant has "
                              f"{cls.plant_axes} axes (plant=beam is the one-axis "
                              f"ball-and-beam)")
-        eval_steps = int(math.ceil(spec.steps * spec.metrics.eval_window_frac))
+        window = eval_window(spec.steps, spec.metrics.eval_window_frac)
+        eval_steps = window.stop - window.start
         if eval_steps < spec.metrics.nperseg:
             raise ValueError(
                 f"steps={spec.steps} gives an evaluation window of {eval_steps} steps "
@@ -121,6 +134,10 @@ class PlatePlant(Plant):
         return MetricsParams(**{**values, "fs_hz": 1.0 / plant.control_period_s,
                                 "target_half_width_m": task.d_target_m})
 
+    def warm_kernels(self) -> None:
+        for group in (PLANT_GROUP, OBSERVER_GROUP, BATCH_GROUP):
+            kernels_ready(group)
+
     def make_env(self, run_dir: Path | None) -> Any:
         return ENVS[self.spec.mode](self.spec, run_dir)
 
@@ -129,6 +146,9 @@ class PlatePlant(Plant):
 
     def controller_rewards(self, reward: float, info: Mapping[str, Any]) -> np.ndarray:
         return np.asarray(info["axis_reward"])[None]
+
+    def zero_rewards(self) -> np.ndarray:
+        return np.zeros((1, len(AXES)))          # (the env rewards both axes, a beam too)
 
     def row(self, step: int, obs: np.ndarray, action: np.ndarray, obs_next: np.ndarray,
             reward: float, info: Mapping[str, Any], terminated: bool, truncated: bool

@@ -29,10 +29,11 @@ import logging
 import signal
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
+from snnctl.common import jit
 from snnctl.common.io import CheckpointError, one_line
 from snnctl.controllers.base import CONTROLLERS, Controller, ControllerKind
 from snnctl.loop.core import Callback, ClosedLoop, LoopOptions, LoopState, Recorder
@@ -218,14 +219,15 @@ def run(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
     spec = with_checkpoint_config(spec)
     with _plot_worker(spec) as plots:
         ctrl = build_controller(spec, run_dir)  # a checkpoint is read before anything is written
-        run_dir.mkdir(parents=True, exist_ok=True)
+        compile_s = warm_up(plant, kind, ctrl)
         env = plant.make_env(run_dir)
         try:
-            obs, _ = env.reset(seed=spec.seed)
+            obs, _ = env.reset(seed=spec.seed)   # (a port that cannot open: nothing written)
+            run_dir.mkdir(parents=True, exist_ok=True)
             ctrl.reset(batch=1, seed=spec.seed)
-            session = _Session(spec, run_dir, env, ctrl, kind, plant,
-                               LoopState(obs=np.asarray(obs)), Recorder(), 0.0, plots)
-            return session.run()
+            parts = _Parts(env, ctrl, kind, plant, compile_s)
+            return _Session(spec, run_dir, parts, LoopState(obs=np.asarray(obs)), Recorder(),
+                            0.0, plots).run()
         finally:
             env.close()
 
@@ -248,6 +250,7 @@ def resume(path: str | Path, spec_override: RunSpec | None = None) -> dict[str, 
     ctrl = kind.restore(dataclasses.replace(spec, checkpoint=None))
     load_controller_state(ctrl, ck.controller, where)
     with _plot_worker(spec) as plots:
+        compile_s = warm_up(plant, kind, ctrl)
         env = plant.make_env(run_dir)
         try:
             env.reset(seed=spec.seed)
@@ -260,11 +263,32 @@ def resume(path: str | Path, spec_override: RunSpec | None = None) -> dict[str, 
             episodes = np.asarray(ck.trajectory.get("episode", []), dtype=np.int64)
             state = LoopState(obs=np.asarray(ck.obs), step=ck.step, episode=ck.episode,
                               episode_step=int(np.count_nonzero(episodes == ck.episode)))
-            session = _Session(spec, run_dir, env, ctrl, kind, plant, state, recorder,
-                               ck.wall_s, plots)
-            return session.run()
+            parts = _Parts(env, ctrl, kind, plant, compile_s)
+            return _Session(spec, run_dir, parts, state, recorder, ck.wall_s, plots).run()
         finally:
             env.close()
+
+
+def warm_up(plant: Plant, kind: ControllerKind, ctrl: Controller) -> float:
+    """Compile (or load from numba's cache) the plant's and the controller's kernels before
+    the first timed step (the controller's on a copy); returns how long it took, s
+    (``compile_s`` of ``metrics.json``)."""
+    t0 = time.perf_counter()
+    with jit.compile_phase("snnctl's kernels (the plant's and the controller's)"):
+        plant.warm_kernels()
+        kind.warm_up(ctrl, plant.zero_obs(), plant.zero_rewards())
+    return time.perf_counter() - t0
+
+
+class _Parts(NamedTuple):
+    """What a session runs: the env, the controller and their kinds."""
+
+    env: Any
+    ctrl: Controller
+    kind: ControllerKind
+    plant: Plant
+    compile_s: float
+    """Time the kernels took to compile (or load) before the first step, s."""
 
 
 def _plot_worker(spec: RunSpec) -> PlotWorker:
@@ -316,11 +340,12 @@ class _Session:
     """One run (or resumed segment) of a run folder: the loop with its callbacks, and the
     folder's outputs."""
 
-    def __init__(self, spec: RunSpec, run_dir: Path, env: Any, ctrl: Controller,
-                 kind: ControllerKind, plant: Plant, state: LoopState, recorder: Recorder,
-                 wall_s: float, plots: PlotWorker):
+    def __init__(self, spec: RunSpec, run_dir: Path, parts: _Parts, state: LoopState,
+                 recorder: Recorder, wall_s: float, plots: PlotWorker):
+        env, ctrl, kind, plant = parts.env, parts.ctrl, parts.kind, parts.plant
         self.spec, self.run_dir, self.env, self.ctrl = spec, run_dir, env, ctrl
         self.kind, self.plant, self.rec, self.plots = kind, plant, recorder, plots
+        self.compile_s = parts.compile_s
         self.wall_before_s = float(wall_s)
         """Wall time of the run's earlier segments (a resumed run), s."""
         self.t_start = time.perf_counter()
@@ -401,7 +426,8 @@ class _Session:
                 "plant_kind": spec.plant_kind, "completed": completed,
                 "env_steps": len(self.rec),
                 "failures": int(np.sum(traj["failed"])) if len(self.rec) else 0,
-                "wall_s": self.wall_s(), **run_meta(spec, self.ctrl, self.kind)}
+                "wall_s": self.wall_s(), "compile_s": self.compile_s,
+                **run_meta(spec, self.ctrl, self.kind)}
         link = getattr(self.env.unwrapped, "link_stats", None)
         if link is not None:
             meta["link"] = link() if callable(link) else link
