@@ -17,7 +17,7 @@ from conftest import register_snn_wrapper
 from snnctl.envs import DecisionParams, PlantParams
 from snnctl.experiments import training
 from snnctl.metrics import MetricsParams
-from snnctl.runs import checkpoint
+from snnctl.runs import checkpoint, session
 from snnctl.snn.config import BDMSNNConfig
 from snnctl.spec import RunSpec, TrainingSpec
 
@@ -198,7 +198,7 @@ def test_bad_training_settings_are_refused_with_the_value():
         training.train(spec(), (600, 300), seed=0, episode_steps=100, cache_dir=None,
                        work_dir=Path("."))
     with pytest.raises(ValueError, match="ppo.total_timesteps"):
-        runner.kind_of(spec(controller="ppo", train=TrainingSpec(steps=1000)))
+        session.kind_of(spec(controller="ppo", train=TrainingSpec(steps=1000)))
     with pytest.raises(ValueError, match="snapshot_steps"):
         spec(snapshot_steps=(100, 400))
     with pytest.raises(ValueError, match="train.episode_steps"):
