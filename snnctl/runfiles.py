@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from snnctl.common.io import PathLike, atomic_write_json, atomic_write_text
+from snnctl.common.io import PathLike, atomic_write_bytes, atomic_write_json, atomic_write_text
 from snnctl.metrics import META_KEYS
 
 TRAJECTORY_FILE = "trajectory.csv"
@@ -38,6 +38,9 @@ PLOTS_DIR = "plots"
 HYDRA_DIR = ".hydra"
 """Hydra's record of the config and overrides in a run folder."""
 
+RASTERS_FILE = "spike_rasters.npz"
+"""The spike rasters a run logged to TensorBoard (NumPy ``.npz``, no pickle: one bool array
+``s<step>_<population>`` (T, n) per raster and population)."""
 INT_COLUMNS = ("step", "episode", "env", "state", "state_x", "state_y", "action")
 """Columns stored as integers."""
 BOOL_COLUMNS = ("in_target", "predicted", "failed", "done", "decided")
@@ -252,3 +255,22 @@ def _int(v: Any) -> int:
     if not isinstance(v, int) or isinstance(v, bool):
         raise TypeError(f"{v!r} is not an integer")
     return v
+
+
+def write_rasters(path: PathLike, rasters: Mapping[int, Mapping[str, np.ndarray]]) -> Path:
+    """Write spike rasters (step -> population -> (T, n) bool) as :data:`RASTERS_FILE`."""
+    buf = io.BytesIO()
+    arrays: dict[str, Any] = {f"s{step}_{pop}": np.asarray(spikes, dtype=bool)
+                              for step, raster in rasters.items() for pop, spikes in raster.items()}
+    np.savez_compressed(buf, **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def read_rasters(path: PathLike) -> dict[int, dict[str, np.ndarray]]:
+    """The rasters of :func:`write_rasters` (read without pickles), in step order."""
+    out: dict[int, dict[str, np.ndarray]] = {}
+    with np.load(Path(path), allow_pickle=False) as data:
+        for key in data.files:
+            step, _, pop = key[1:].partition("_")
+            out.setdefault(int(step), {})[pop] = np.asarray(data[key], dtype=bool)
+    return dict(sorted(out.items()))

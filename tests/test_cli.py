@@ -76,7 +76,10 @@ def test_tensorboard_events_are_readable(default_run):
     assert len(acc.Scalars("env_reward/x")) == 110
     assert any(t.startswith("weights/") for t in tags["histograms"])
     assert "spike_raster" in tags["images"]
+    image = acc.Images("spike_raster")[-1]
+    assert image.step == 1000 and image.width > 500       # a labelled figure, not 28 pixels
     assert "config/text_summary" in tags["tensors"]
+    assert (run / "plots" / "spike_raster.png").stat().st_size > 5000
 
 
 def test_checkpoint_loads_and_restarts_a_controller(default_run, tmp_path):
@@ -121,12 +124,53 @@ def test_bad_input_fails_with_a_message_naming_it(tmp_path, override, words):
         assert w in out, out
 
 
-def test_help_and_cfg_show_the_groups(tmp_path):
-    proc = snnctl(["--help"], tmp_path)
-    for group in ("mode:", "plant:", "controller:", "eval:"):
-        assert group in proc.stdout
+def test_help_says_what_it_does_lists_the_options_and_the_other_commands(tmp_path):
+    from snnctl.cli.main import OTHER_SCRIPTS
+
+    text = snnctl(["--help"], tmp_path).stdout
+    lines = text.splitlines()
+    assert len(lines) <= 60 and "spiking basal-ganglia" in lines[0]
+    for group, option in (("plant", "turbulent"), ("controller", "lqr"), ("mode", "serial"),
+                          ("task", "robust"), ("experiment", "cartpole")):
+        at = next(i for i, ln in enumerate(lines) if ln.strip().startswith(group))
+        block = " ".join(lines[at:at + 3])          # (a group's options may wrap)
+        assert option in block, block
+    assert "schema" not in text                       # internal schemas are not options
+    for name, _ in OTHER_SCRIPTS:
+        assert name in text
+        script_help = subprocess.run([sys.executable, "-m", f"snnctl.cli.{name[7:]}"
+                                      if name != "snnctl-migrate-checkpoint"
+                                      else "snnctl.cli.migrate", "--help"],
+                                     capture_output=True, text=True, timeout=120)
+        assert script_help.returncode == 0 and "usage:" in script_help.stdout
     job = snnctl(["--cfg", "job", "mode=ppo"], tmp_path).stdout
     assert "name: ppo" in job and "total_timesteps" in job
+
+
+def test_every_option_of_the_emulator_has_help():
+    from snnctl.cli.emulator import build_parser
+
+    parser = build_parser()
+    assert parser.description and parser.description.endswith(".")
+    missing = [a.dest for a in parser._actions if a.dest != "help" and not a.help]
+    assert missing == []
+
+
+@pytest.mark.parametrize("args, words", [
+    (["+stepz=100"], ["stepz", "steps"]),
+    (["stepz=100"], ["stepz"]),
+    (["controller=lqr_schema"], ["controller=lqr_schema", "allowed", "lqr"]),
+    (["plant.rolling_resistanc=0.1"], ["rolling_resistanc", "rolling_resistance"]),
+    (["mode=serial", "serial.url=/dev/no_such_port"], ["/dev/no_such_port", "cannot open"]),
+])
+def test_a_bad_input_is_one_line_exit_2_and_leaves_no_folder(tmp_path, args, words):
+    proc = snnctl(SHORT + args + ["hydra.run.dir=runs/x"], tmp_path, check=False)
+    assert proc.returncode == 2, proc.stderr
+    err = proc.stderr.strip()
+    assert err.count("\n") == 0 and err.startswith("snnctl: error: "), err
+    for w in words:
+        assert w in err, err
+    assert not (tmp_path / "runs").exists()
 
 
 def compose(overrides):
@@ -193,7 +237,9 @@ def test_sigterm_saves_then_resume_equals_uninterrupted(tmp_path):
     partial = read_trajectory_csv(tmp_path / "cut" / "trajectory.csv")
     assert 0 < partial["step"].size < 1500
 
-    snnctl([f"resume={tmp_path / 'cut'}", "hydra.run.dir=resume_log"], tmp_path)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    snnctl([f"resume={tmp_path / 'cut'}"], tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before    # no folder of its own
     snnctl(args + ["hydra.run.dir=whole"], tmp_path)
     cut = read_trajectory_csv(tmp_path / "cut" / "trajectory.csv")
     whole = read_trajectory_csv(tmp_path / "whole" / "trajectory.csv")

@@ -170,3 +170,31 @@ def test_a_run_that_fails_stops_its_plot_worker(tmp_path, monkeypatch):
         runner.run(RunSpec(controller="lqr", steps=1200, progress="none"), tmp_path / "run")
     assert len(started) == 1 and started[0] is not None
     assert started[0].returncode is not None        # stopped and reaped
+
+
+def test_kept_rasters_are_drawn_labelled_into_plots_and_tensorboard(tmp_path):
+    """Rasters survive their file bit for bit; the last is drawn into plots/, and at most
+    TB_RASTERS_MAX evenly spaced ones (first and last among them) become TensorBoard images."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from snnctl.plants.raster_figures import TB_RASTERS_MAX, TB_TAG, draw_rasters
+    from snnctl.runfiles import RASTERS_FILE, read_rasters, write_rasters
+
+    rng = np.random.default_rng(0)
+    steps = list(range(100, 100 * (TB_RASTERS_MAX + 6), 100))
+    rasters = {s: {"CX": rng.random((30, 40)) < 0.1, "STR_D1": rng.random((30, 16)) < 0.2}
+               for s in steps}
+    write_rasters(tmp_path / RASTERS_FILE, rasters)
+    back = read_rasters(tmp_path / RASTERS_FILE)
+    assert list(back) == steps
+    for s in steps:
+        for pop in ("CX", "STR_D1"):
+            np.testing.assert_array_equal(back[s][pop], rasters[s][pop])
+    written = draw_rasters(tmp_path)
+    assert (tmp_path / "plots" / "spike_raster.png") in written
+    acc = EventAccumulator(str(tmp_path / "tb"), size_guidance={"images": 0})
+    acc.Reload()
+    images = acc.Images(TB_TAG)
+    assert len(images) == TB_RASTERS_MAX
+    assert images[0].step == steps[0] and images[-1].step == steps[-1]
+    assert draw_rasters(tmp_path / "nothing") == []

@@ -189,3 +189,38 @@ def test_every_controller_goes_through_the_same_runner_and_files(tmp_path, contr
     assert checkpoint.load_checkpoint(run_dir)["completed"]
     if controller == "ppo":
         assert (run_dir / "ppo_model.zip").is_file()
+
+
+COMPILE_S = 0.3
+"""How long the stand-in's first decision in a process takes (a kernel compiling)."""
+
+
+def test_no_timed_decision_includes_compilation(tmp_path):
+    """A controller whose first decision in the process compiles (slow, once): its kind's
+    warm-up runs that first decision on a copy before the first timed step, so no
+    ``decision_us`` includes it and ``compile_s`` does."""
+    import copy
+    import time
+
+    from conftest import register_kind
+
+    from snnctl.controllers.region_policy import RegionPolicyController, RegionPolicyKind
+
+    state = {"compiled": False}
+
+    class Compiling(RegionPolicyController):
+        def predict(self, obs):
+            if not state["compiled"]:
+                time.sleep(COMPILE_S)
+                state["compiled"] = True
+            return super().predict(obs)
+
+    def warm_up(self, controller, obs, env_reward):
+        copy.deepcopy(controller).predict(np.asarray(obs)[None])
+
+    register_kind("compiling", lambda s: Compiling(s.plant, s.task), base=RegionPolicyKind,
+                  warm_up=warm_up)
+    m = runner.run(spec(controller="compiling", controller_config=None, steps=300,
+                        checkpoint_every=0), tmp_path / "run")
+    assert state["compiled"] and m["compile_s"] >= COMPILE_S
+    assert m["decision_us_max"] < COMPILE_S * 1e6 / 3

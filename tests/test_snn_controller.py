@@ -163,5 +163,7 @@ def test_tensorboard_raster_is_the_latest_decision_though_few_are_recorded(task,
             assert want.keys() == got.keys()
             for name in want:
                 np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+                np.testing.assert_array_equal(log.rasters[step][name], want[name])
     log.close()
+    assert sorted(log.rasters) == list(range(spec.tb_every, spec.steps + 1, spec.tb_every))
     assert recorded == (spec.steps // spec.tb_every) * lazy.decision_period_steps

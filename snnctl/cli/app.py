@@ -39,6 +39,7 @@ from snnctl.cli.schemas import (
     SUMMARY_KEYS,
     build_spec,
     container,
+    kind_schemas,
     register_schemas,
     run_schema,
     typed,
@@ -175,9 +176,26 @@ def hydra_error_line(text: str) -> str:
                 f"{', '.join(allowed.split())}")
     unknown = re.search(r"Key '([^']+)' (?:is )?not in '(\w+)'", joined)
     if unknown:
-        return (f"{unknown.group(1)}=... is not a key of snnctl's config "
-                f"(see snnctl --help, or snnctl --cfg job for every key)")
+        key, schema = unknown.groups()
+        full = re.search(r"full_key: (\S+)", text)
+        name = full.group(1) if full else key
+        close = difflib.get_close_matches(key, schema_fields(schema), n=1)
+        hint = f"did you mean {name.rsplit('.', 1)[0] + '.' if '.' in name else ''}{close[0]}?" \
+            if close else "see snnctl --help, or snnctl --cfg job for every key"
+        return f"{name}=... is not a key of snnctl's config; {hint}"
     return joined
+
+
+def schema_fields(schema: str) -> list[str]:
+    """The keys of the generated schema named ``schema`` (``RunSchema``, ``plant_plate_schema``,
+    ...: :func:`snnctl.cli.schemas.register_schemas`)."""
+    if schema == "RunSchema":
+        return [f.name for f in dataclasses.fields(RUN_SCHEMA)]
+    for group, kinds in kind_schemas().items():
+        for name, (cls, _) in kinds.items():
+            if f"{group}_{name}_schema" == schema:
+                return [f.name for f in dataclasses.fields(cls)]
+    return []
 
 
 def main() -> bool:
@@ -220,11 +238,24 @@ def main() -> bool:
     return single == [True] and exit_codes == [0]
 
 
+def in_resumed_folder(argv: list[str]) -> list[str]:
+    """``argv`` with, for ``resume=RUN``, Hydra's job folder set to the resumed run's own and
+    no ``.hydra`` record written over the run's (a resumed run writes into its folder only;
+    Hydra's log of the job is appended to the run's)."""
+    given = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
+    if not given or not given[-1] or any(a.startswith("hydra.run.dir=") for a in argv):
+        return argv
+    folder = Path(given[-1])
+    folder = folder.parent if folder.is_file() else folder
+    return [*argv, f"hydra.run.dir={folder}", "hydra.output_subdir=null"]
+
+
 def console_main() -> None:
     """Console entry point ``snnctl``: :func:`main`, then, after a single successful run with
     every output written, flushed and closed, exit without the interpreter's teardown of
     torch, numba and the rest (0.3-0.5 s that do nothing for a finished run). A multirun, a
     failure, or a process with other threads still running exits the usual way."""
+    sys.argv[1:] = in_resumed_folder(sys.argv[1:])
     if main() and threading.active_count() == 1:
         logging.shutdown()
         sys.stdout.flush()
@@ -237,18 +268,17 @@ if __name__ == "__main__":
 
 
 class CompareOnMultirunEnd(Callback):
-    """Hydra callback: when a sweep ends, write the comparison report into ``<sweep>/<out>``.
-
-    Used by ``+experiment=paper_comparison``; any sweep can add it with
-    ``+hydra.callbacks.compare._target_=snnctl.cli.app.CompareOnMultirunEnd``.
-    """
-
-    def __init__(self, out: str = "report", group_by: list[str] | None = None):
-        self.out = out
-        self.group_by = list(group_by or [])
+    """Hydra callback of snnctl's own config (``conf/config.yaml``): when a sweep ends and its
+    config has a ``report`` node (``+report.out=report``, set by ``+experiment=paper_comparison``
+    and ``+experiment=learning_curves``), write the comparison report into
+    ``<sweep dir>/<report.out>``, grouped by ``report.group_by`` too."""
 
     def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
+        report = config.get("report")
+        if report is None:
+            return
         sweep_dir = Path(config.hydra.sweep.dir)
         command = " ".join(["snnctl", "-m", *config.hydra.overrides.task])
-        compare([sweep_dir], sweep_dir / self.out, group_by=self.group_by, command=command)
-        print(f"snnctl: comparison report written to {sweep_dir / self.out}")
+        out = sweep_dir / str(report.out)
+        compare([sweep_dir], out, group_by=list(report.group_by), command=command)
+        print(f"snnctl: comparison report written to {out}")

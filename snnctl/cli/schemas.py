@@ -126,6 +126,16 @@ def schema_of(cls: type, name: str, exclude: tuple[str, ...] = (),
     return dataclasses.make_dataclass(name, fields)
 
 
+@dataclasses.dataclass
+class ReportSchema:
+    """The comparison report a sweep writes when it ends (``report.*``; None: none)."""
+
+    out: str = "report"
+    """Its folder inside the sweep's folder."""
+    group_by: list[str] = dataclasses.field(default_factory=list)
+    """Keys the runs are grouped by, besides the controller (a metrics key or an override)."""
+
+
 RUN_NODES = ("mode", "plant_kind", "plant", "task", "controller", "controller_config",
              "metrics", "serial", "ppo", "config_text", "train")
 """``RunSpec`` fields that are config nodes (or derived), not top-level keys."""
@@ -143,7 +153,8 @@ def run_schema() -> type:
              ("mode", ModeSchema, dataclasses.field(default_factory=ModeSchema)),
              ("train", train, dataclasses.field(default_factory=train)),
              ("learning_curve", curve | None, dataclasses.field(default=None)),
-             ("comparison", ComparisonSchema | None, dataclasses.field(default=None))]
+             ("comparison", ComparisonSchema | None, dataclasses.field(default=None)),
+             ("report", ReportSchema | None, dataclasses.field(default=None))]
     nodes += [(name, Any, dataclasses.field(default=None))
               for name in ("plant", "task", "controller", "eval", "serial", "ppo")]
     return dataclasses.make_dataclass("RunSchema", nodes, bases=(base,))

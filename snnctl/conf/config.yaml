@@ -37,6 +37,9 @@ progress: auto           # auto | bar | log | none
 plots: true              # write plots/ at the end of the run
 
 hydra:
+  callbacks:
+    report:                # writes the report of a sweep with a `report` node when it ends
+      _target_: snnctl.cli.app.CompareOnMultirunEnd
   run:
     dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}_${mode.name}_${controller.name}_s${seed}
   sweep:

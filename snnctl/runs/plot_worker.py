@@ -52,8 +52,14 @@ directory; its folder first on the path only if it is not on it already)."""
 
 
 def run_plot_job(job: PlotJob) -> None:
-    """Run one plot job in this process (the worker's and the fallback's one code path)."""
+    """Run one plot job in this process (the worker's and the fallback's one code path): the
+    plant's figures, then the run's spike rasters (any plant's)."""
+    from snnctl.plants import raster_figures  # matplotlib: loaded only to draw
+
     PLANTS.get(job.plant).draw(**job.kwargs)
+    run_dir = job.kwargs.get("run_dir")
+    if run_dir is not None:
+        raster_figures.draw_rasters(Path(run_dir))
 
 
 class PlotWorker:
@@ -168,6 +174,7 @@ def main(kind: str) -> int:
     if hasattr(os, "nice"):
         os.nice(WORKER_NICENESS)
     PLANTS.get(kind).warm_up()                       # (the work done ahead of the job)
+    from snnctl.plants import raster_figures  # noqa: F401 - imported ahead of the job too
     line = sys.stdin.readline()
     if not line.strip():
         return 0                                     # closed without a job

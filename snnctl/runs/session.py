@@ -43,6 +43,7 @@ from snnctl.metrics import incomplete_metrics
 from snnctl.plants.base import Plant, plant_of
 from snnctl.runfiles import (
     METRICS_FILE,
+    RASTERS_FILE,
     TRAJECTORY_FILE,
     read_snapshot,
     snapshot_dir,
@@ -419,6 +420,7 @@ class _Session:
         spec, plant = self.spec, self.plant
         traj = self.rec.arrays()
         write_trajectory_csv(self.run_dir / TRAJECTORY_FILE, traj, plant.columns)
+        tb.save_rasters(self.run_dir / RASTERS_FILE)
         job = plant.plot_job(self.run_dir) if completed and spec.plots else None
         if job is not None and not job.needs_metrics:
             self.plots.submit(job)

@@ -1,9 +1,11 @@
 """TensorBoard logging of a run (``tb/`` in the run folder).
 
 Scalars per axis (reward, error, in target) and the decision latency every
-``tb_scalar_every`` steps; the plastic D1/D2 weights as histograms and a spike raster of the
-most recent decision as an image every ``tb_every`` steps (controllers that expose
-``weights()`` / ``last_raster()``); the config as text; the final metrics as scalars.
+``tb_scalar_every`` steps; the plastic D1/D2 weights as histograms every ``tb_every`` steps
+(controllers that expose ``weights()``), and the spike raster of the most recent decision
+(``last_raster()``) kept then: at the end of the run they are saved
+(:data:`snnctl.runfiles.RASTERS_FILE`) and the plot worker draws them, labelled, into
+``plots/`` and as TensorBoard images; the config as text; the final metrics as scalars.
 ``tensorboard --logdir`` over a sweep folder shows the runs side by side.
 """
 
@@ -17,30 +19,7 @@ import numpy as np
 from torch.utils.tensorboard.summary import scalar
 
 from snnctl.loop.core import Callback, ClosedLoop
-
-RASTER_SCALE_PX = 4
-"""Each spike of the raster image is drawn as a square of this many pixels."""
-RASTER_GAP_PX = 2
-"""Grey rows separating populations in the raster image."""
-
-
-def raster_image(raster: Mapping[str, np.ndarray]) -> np.ndarray:
-    """(3, H, W) uint8 image of per-population (T, n) spike arrays: neurons down, time right."""
-    blocks = []
-    for _name, spikes in raster.items():
-        s = np.asarray(spikes, dtype=bool)
-        if s.ndim != 2 or s.size == 0:
-            continue
-        img = np.where(s.T, 0, 255).astype(np.uint8)  # (n, T): black spikes on white
-        blocks.append(img)
-        blocks.append(np.full((RASTER_GAP_PX, s.shape[0]), 160, dtype=np.uint8))
-    if not blocks:
-        return np.full((3, 1, 1), 255, dtype=np.uint8)
-    width = max(b.shape[1] for b in blocks)
-    blocks = [np.pad(b, ((0, 0), (0, width - b.shape[1])), constant_values=255) for b in blocks]
-    img = np.concatenate(blocks, axis=0)
-    img = np.kron(img, np.ones((RASTER_SCALE_PX, RASTER_SCALE_PX), dtype=np.uint8))
-    return np.repeat(img[None], 3, axis=0)
+from snnctl.runfiles import read_rasters, write_rasters
 
 
 class RunLogger:
@@ -58,6 +37,8 @@ class RunLogger:
             if isinstance(backend, str):     # what controller.backend=auto resolved to
                 text += f"\n# the controller's backend: {backend}"
             self.writer.add_text("config", "```\n" + text + "\n```", 0)
+        self.rasters: dict[int, dict[str, np.ndarray]] = {}
+        """Step -> the spike raster logged then, per population (T, n) bool."""
         self._raster_of = controller if spec.tb_every and hasattr(controller,
                                                                   "record_raster") else None
         """The controller whose spike raster is logged (None: no raster)."""
@@ -93,7 +74,9 @@ class RunLogger:
                     w.add_histogram(f"weights/{name}", np.asarray(value), step)
             raster = getattr(controller, "last_raster", None)
             if callable(raster):
-                w.add_image("spike_raster", raster_image(raster()), step, dataformats="CHW")
+                last = raster()
+                if last:
+                    self.rasters[step] = {k: np.asarray(v, dtype=bool) for k, v in last.items()}
         self._arm_raster(step)
 
     def log_final(self, metrics: Mapping[str, Any]) -> None:
@@ -104,6 +87,14 @@ class RunLogger:
             elif isinstance(value, Mapping):
                 for k2, v2 in _flatten(key, value).items():
                     self.writer.add_scalar(f"metrics/{k2}", v2, step)
+
+    def save_rasters(self, path: Path) -> Path | None:
+        """Write the rasters kept (:data:`snnctl.runfiles.RASTERS_FILE`), after those a resumed
+        run's folder holds from before; None: none kept."""
+        if not self.rasters:
+            return None
+        before = read_rasters(path) if path.is_file() else {}
+        return write_rasters(path, {**before, **self.rasters})
 
     def close(self) -> None:
         self.writer.flush()

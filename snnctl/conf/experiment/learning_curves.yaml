@@ -41,7 +41,7 @@ hydra:
       controller: bdm_snn,ppo          # the method axis; bdm_snn first (the longer jobs)
       plant: turbulent,frictionless    # one panel each
       seed: range(0,3)                 # training seeds
-  callbacks:
-    compare:
-      _target_: snnctl.cli.app.CompareOnMultirunEnd
-      out: report
+
+report:                  # the comparison report written when the sweep ends
+  out: report
+  group_by: []

@@ -34,8 +34,7 @@ hydra:
     params:
       seed: range(0,10)   # outermost: the first seed's jobs train every row's controller
       +method: lqr,ppo,ppo_matched,bdm_snn_online,bdm_snn_trained
-  callbacks:
-    compare:
-      _target_: snnctl.cli.app.CompareOnMultirunEnd
-      out: report
-      group_by: [method]
+
+report:                  # the comparison report written when the sweep ends
+  out: report
+  group_by: [method]
