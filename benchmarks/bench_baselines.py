@@ -1,4 +1,4 @@
-"""Baselines benchmark (issue 5): PPO training throughput and decision latencies (prints only).
+"""Baselines benchmark: PPO training throughput and decision latencies (prints only).
 
     python benchmarks/bench_baselines.py [--ppo-steps 50000] [--full] [--decisions 2000]
 

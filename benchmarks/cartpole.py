@@ -1,4 +1,4 @@
-"""CartPole-v1 (issue 17): the BDM-SNN learning online against SB3 PPO, over seeds: prints it.
+"""CartPole-v1: the BDM-SNN learning online against SB3 PPO, over seeds: prints it.
 
 Each (method, seed) is one ``snnctl +experiment=cartpole controller=METHOD seed=S`` run (the
 command the README gives), in a run folder under ``--out``; ``--jobs`` run at once. Per method

@@ -1,7 +1,7 @@
 """Barto, Sutton & Anderson's (1983) tabular ASE/ACE on CartPole-v1, and what its success hangs
 on: prints the fraction of seeds solved per setting.
 
-The BDM-SNN's CartPole task (issue 17) is the spiking form of this actor-critic: the same 162
+The BDM-SNN's CartPole task is the spiking form of this actor-critic: the same 162
 BOXES (:func:`snnctl.tasks.cartpole.boxes`), the same failure signal, a TD critic, and an
 actor whose weights move by the TD error times an eligibility trace. This script runs the
 tabular original on the unmodified Gymnasium env and varies one ingredient at a time, to tell

@@ -1,6 +1,6 @@
 """How much a per-state learner can learn from the reward in one run: prints it per state.
 
-Issue 3 asks the BDM-SNN to learn, online in one 5000-step run, a state->action policy good
+The BDM-SNN is asked to learn, online in one 5000-step run, a state->action policy good
 enough to reach the target under turbulence and to hold it on a frictionless plate. This
 script measures the learning signal any per-state learner gets from the shaped reward, to
 tell a weak learner from a weak signal.
@@ -20,7 +20,7 @@ which compares the two actions' sample means over those n sojourns (n/2 each) pi
 correct one. The product over the non-target states estimates how often such a learner gets
 the whole table right.
 
-``--task robust`` (issue 13, ``conf/task/robust.yaml``) measures the same for the robust
+``--task robust`` (``conf/task/robust.yaml``) measures the same for the robust
 task: a sojourn is then a decision, held for ``hold_steps`` steps; states are the task's
 encoding (the Smith-predicted sliding variable) and rewards its potential-based reward.
 

@@ -35,7 +35,7 @@ from snnctl.physics import decision as dp
 HOLD_S = 1.0
 """Hold time of the time-to-target metric (metrics.md default)."""
 INIT_POS_MIN_M = 0.05
-"""Random starts in the far regions (|e| >= 0.05 m per axis), as in issue 3."""
+"""Random starts in the far regions (|e| >= 0.05 m per axis)."""
 MAX_PLATES_PER_CHUNK = 4096
 """Plates simulated at once (bounds memory; the result does not depend on it)."""
 

@@ -1,4 +1,4 @@
-"""PPO acceptance (issue 5): train with the default budget, evaluate over 5 seeds.
+"""PPO acceptance: train with the default budget, evaluate over 5 seeds.
 
 Trains :func:`snnctl.baselines.ppo.train_ppo` with the default :class:`PPOConfig` (or loads a saved
 model with ``--load``), then rolls out one 5000-step deterministic episode per evaluation seed

@@ -1,14 +1,14 @@
-"""Learning figures of the BDM-SNN (issues 3 and 13): prints them.
+"""Learning figures of the BDM-SNN: prints them.
 
 Each seed is one plate of a vector env (plate i of a run with seed s is the single env reset
 with seed s + i) with its own two networks.
 
-* ``--task paper`` (issue 3): learning online from fresh weights for ``--steps`` steps with
+* ``--task paper``: learning online from fresh weights for ``--steps`` steps with
   random starts in the far regions (``init_pos_min_m=0.05``). Per condition and rule: the
   fraction of seeds that reach the target (time to target as in ``shared/spec/metrics.md``:
   inside the target and staying for ``hold_s``) and the median / quartiles over seeds of the
   time in target over the last half of the run.
-* ``--task robust`` (issue 13; ``conf/task/robust.yaml``): the recipe of
+* ``--task robust`` (``conf/task/robust.yaml``): the recipe of
   ``+experiment=train_robust`` — ``--train`` steps (100,000) in ``--episode``-step episodes
   (250) on the condition's plate — then an evaluation of ``--steps`` (5000) steps, learning
   on (``--frozen``: off), on env seeds no training saw; LQR runs on the same evaluation seeds.

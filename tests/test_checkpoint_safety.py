@@ -1,4 +1,4 @@
-"""Checkpoints and models are data, never code (issue 19).
+"""Checkpoints and models are data, never code.
 
 Every path that reads a file a user names — ``checkpoint=``, ``resume=``, the PPO cache,
 ``sim2real --checkpoint``, ``snnctl-compare`` — is given a *payload*: a pickle that, if it

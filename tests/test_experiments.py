@@ -1,4 +1,4 @@
-"""A miniature of each experiment of issue 14, end to end through the CLI, and its report.
+"""A miniature of each experiment, end to end through the CLI, and its report.
 
 ``+experiment=paper_comparison`` (5 rows x 2 evaluation seeds) and
 ``+experiment=learning_curves`` (2 methods x 2 plates x 1 training seed, budgets of about a

@@ -1,4 +1,4 @@
-"""Export to NIR (issue 16): the graph read back with ``nir.read`` holds every weight, bias and
+"""Export to NIR: the graph read back with ``nir.read`` holds every weight, bias and
 time constant of the trained networks; simulated by another framework it takes snnctl's
 decisions.
 

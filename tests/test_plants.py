@@ -1,4 +1,4 @@
-"""Other plants through the task interface (issue 17): Gymnasium's CartPole-v1 and a one-axis
+"""Other plants through the task interface: Gymnasium's CartPole-v1 and a one-axis
 ball-and-beam, in the runner with its run folders, checkpoints and resume."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""PPO baseline (issue 5): SB3 PPO on the project's plant, saved, reloaded, deterministic."""
+"""PPO baseline: SB3 PPO on the project's plant, saved, reloaded, deterministic."""
 
 from __future__ import annotations
 

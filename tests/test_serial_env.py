@@ -381,7 +381,7 @@ def assert_every_fault_counted(env, emu):
 
 @pytest.mark.slow
 def test_pty_10000_lockstep_steps_on_a_noisy_line_count_every_fault(tmp_path):
-    """Issue 15's line: 5 % of POS lines corrupted, 2 % lost, independently (runs of faults
+    """A noisy line: 5 % of POS lines corrupted, 2 % lost, independently (runs of faults
     happen). 10,000 lock-step steps finish; every fault is counted by reason; the resends
     never advanced the plate (one POS frame per seq, in order); no tilt outside the limits.
     (A shorter read timeout than the default keeps the test quick; the link timeout is the
@@ -636,7 +636,7 @@ def test_pty_sim_trained_snn_brings_the_emulated_ball_into_the_target(tmp_path):
     changing, every command it sent is within the limits, and every exit levels the plate.
     (Measured over 50 training x start seeds in simulation with this recipe: the ball enters
     the target region in 98 % (the previous one-step reward baseline: 10 %), holds it for 1 s
-    in 36 %, leaves the plate in 20 % — issue 3's learning figures set these rates.)"""
+    in 36 %, leaves the plate in 20 %; the learning figures of docs/results set these rates.)"""
     from snnctl.controllers.bdm_snn import BDMSNNController
     from snnctl.snn.config import BDMSNNConfig
 

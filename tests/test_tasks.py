@@ -1,4 +1,4 @@
-"""The decision problem as a family (issue 13): the sliding encoder, graded and level decoders,
+"""The decision problem as a family: the sliding encoder, graded and level decoders,
 the potential-based reward, the Smith predictor, holds with semi-MDP credit, bad tasks."""
 
 import copy

@@ -1,4 +1,4 @@
-"""SB3 PPO on Gymnasium's CartPole-v1 (issue 17): the baseline beside the BDM-SNN.
+"""SB3 PPO on Gymnasium's CartPole-v1: the baseline beside the BDM-SNN.
 
 PPO learns from its training episodes, so its score is theirs: every finished training
 episode's return, in the order the episodes ended (over ``n_envs`` envs stepped together),

@@ -1,5 +1,5 @@
 # @package _global_
-# The BDM-SNN on Gymnasium's CartPole-v1 (issue 17): one network learns online by R-STDP from
+# The BDM-SNN on Gymnasium's CartPole-v1: one network learns online by R-STDP from
 # fresh weights for up to 500 episodes; metrics.json has episode_returns and
 # solved_at_episode (the first episode at which the mean of the last 100 returns is >= 475).
 #

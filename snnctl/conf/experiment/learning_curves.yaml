@@ -1,5 +1,5 @@
 # @package _global_
-# Learning curves at equal training budgets (issue 14): PPO and the BDM-SNN (task=robust) trained
+# Learning curves at equal training budgets: PPO and the BDM-SNN (task=robust) trained
 # on a plate up to the largest budget with a snapshot at each budget, every snapshot evaluated on
 # the same evaluation seeds (5000 steps each, on the same plate; the SNN with learning on). One job
 # per (method, plate, training seed); then the comparison writes <sweep dir>/report/ (summary.md,

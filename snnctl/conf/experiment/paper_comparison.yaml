@@ -1,5 +1,5 @@
 # @package _global_
-# The paper's comparison at equal training budgets (issue 14), end to end. Five rows (the
+# The paper's comparison at equal training budgets, end to end. Five rows (the
 # `method` configs, conf/method/), each over the same 10 evaluation seeds on the turbulent plate,
 # 5000 steps (100 s) per run, the metrics over the last half:
 #   lqr              discrete LQR (no training);

@@ -1,5 +1,5 @@
 # @package _global_
-# Train the BDM-SNN on the robust task (issue 13): 100,000 environment steps on one plate
+# Train the BDM-SNN on the robust task: 100,000 environment steps on one plate
 # (the plate given on the command line: plant=turbulent, plant=frictionless, ...), in
 # 250-step (5 s) episodes from random starts, R-STDP on; then the run folder is the
 # checkpoint of an evaluation:

@@ -1,4 +1,4 @@
-# Gymnasium's CartPole-v1, unmodified, as a task of one BDM-SNN (issue 17;
+# Gymnasium's CartPole-v1, unmodified, as a task of one BDM-SNN (
 # snnctl.tasks.cartpole.CartPoleParams, whose defaults are the values): Barto, Sutton &
 # Anderson's 3 x 3 x 6 x 3 = 162 BOXES over (x, x_dot, theta, theta_dot) with the edges
 # +-0.8 m, +-0.5 m/s, 0 / +-1 / +-6 deg, +-50 deg/s; two actions (push left / right); the

@@ -1,4 +1,4 @@
-# The decision problem for disturbed and frictionless plates (issue 13; the README's
+# The decision problem for disturbed and frictionless plates (the README's
 # "task=robust" section gives the measurements behind each choice):
 # - states: the sign of the sliding variable sigma = e + 0.3 s * v times 5 bins of |sigma|
 #   (edges 2 / 5 / 10 / 20 mm): 10 states per axis, velocity-aware;
