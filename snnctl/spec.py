@@ -53,8 +53,7 @@ class TrainingSpec:
     def __post_init__(self) -> None:
         _check_int("train.steps", self.steps, 0)
         _check_int("train.episode_steps", self.episode_steps, 1)
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool):
-            raise ValueError(f"train.seed={self.seed!r} must be an integer")
+        _check_int("train.seed", self.seed, 0)
 
 
 @dataclass(frozen=True)
@@ -121,6 +120,7 @@ class RunSpec:
     ``checkpoint=``, and ``snapshot.json``: the step and the wall time so far)."""
 
     def __post_init__(self) -> None:
+        _check_int("seed", self.seed, 0)        # (NumPy's seeds are non-negative)
         if self.mode not in MODES:
             raise ValueError(f"mode={self.mode!r} is unknown; allowed: {MODES}")
         if self.progress not in PROGRESS:

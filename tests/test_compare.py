@@ -304,3 +304,17 @@ def test_verdict_names_the_best_group_in_the_metric_s_direction():
     line = verdict("time_in_target_frac", groups)
     assert line.startswith("**time_in_target_frac**: highest is ppo"), line
     assert "intervals do not overlap" in line
+
+
+def test_labels_from_overrides_are_drawn_as_written(tmp_path):
+    """An override value that matplotlib would parse as TeX (``$\\frac{$``) labels its group
+    as written; the report is made, not a crash naming no run."""
+    for k, note in enumerate(("$\\frac{$", "a$b")):
+        run = tmp_path / "sweep" / str(k)
+        write_run(run, k, 0.0)
+        (run / ".hydra" / "overrides.yaml").write_text(
+            f"- controller=region_policy\n- seed={k}\n- '+note={note}'\n")
+    assert main([str(tmp_path / "sweep"), "--out", str(tmp_path / "out"), "--group-by",
+                 "note"]) == 0
+    assert "$\\frac{$" in (tmp_path / "out" / "summary.md").read_text()
+    assert any(p.stat().st_size > 1000 for p in (tmp_path / "out").glob("*.png"))

@@ -44,6 +44,7 @@ from snnctl.cli.schemas import (
     run_schema,
     typed,
 )
+from snnctl.common.locks import RUN_LOCK_FILE, folder_in_use
 from snnctl.experiments.compare import compare
 from snnctl.experiments.curves import LearningCurveSpec, run_learning_curve
 from snnctl.experiments.training import TrainingInterrupted, run_with_training
@@ -63,8 +64,9 @@ def _job(cfg: Any) -> int:
     try:
         check_keys(cfg)
         if cfg.resume:
-            metrics = session.resume(cfg.resume)
             run_dir = checkpoint_path(cfg.resume).parent
+            metrics = session.resume(cfg.resume,
+                                     resumption(cfg, list(hydra_cfg.overrides.task)))
         elif cfg.learning_curve is not None:
             return _learning_curve_job(cfg, hydra_cfg, run_dir)
         else:
@@ -73,10 +75,17 @@ def _job(cfg: Any) -> int:
     except (session.RunInterrupted, TrainingInterrupted) as exc:
         print(f"snnctl: {exc}", file=sys.stderr)
         return exc.exit_code
+    except session.OutputError as exc:   # a full disk, a quota: the data so far is on disk
+        print(f"snnctl: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     except ValueError as exc:  # bad config or checkpoint: the run could not start
         print(f"snnctl: error: {exc}", file=sys.stderr)
         if fresh and _holds_only(run_dir, start_files):
             _remove_failed_start(run_dir, Path(hydra_cfg.runtime.cwd))
+        elif cfg.resume:         # (a resume that could not start leaves its folder as it was)
+            log_file = run_dir / f"{hydra_cfg.job.name}.log"
+            if _empty_or_missing(log_file):
+                log_file.unlink(missing_ok=True)
         return 2
     except SerialLinkError as exc:  # a serial link fault; the data so far is on disk
         print(f"snnctl: error: {exc} (the run's data so far is in {run_dir})", file=sys.stderr)
@@ -99,6 +108,33 @@ def check_keys(cfg: Any) -> None:
             raise ValueError(f"{key}= is not a key of snnctl's config{hint}; see snnctl --help")
 
 
+RESUME_KEYS = (*session.RESUME_SETTINGS, "mode", "serial.url")
+"""The keys a ``resume=`` takes from the command line (:class:`snnctl.runs.session.
+Resumption`)."""
+
+
+def resumption(cfg: Any, overrides: list[str]) -> session.Resumption:
+    """What the command line gives ``resume=`` (the Hydra ``overrides`` of the job besides
+    ``resume=`` itself): the keys of :data:`RESUME_KEYS`, typed; any other key is a
+    ``ValueError`` naming it (a resume continues the run as it was configured)."""
+    given: dict[str, Any] = {}
+    for item in overrides:
+        key = item.split("=", 1)[0].lstrip("+~")
+        if key == "resume":
+            continue
+        if key in session.RESUME_SETTINGS:
+            given[key] = OmegaConf.to_object(cfg[key]) if OmegaConf.is_config(cfg[key]) \
+                else cfg[key]
+        elif key == "mode":
+            given["mode"] = str(cfg.mode.name)
+        elif key == "serial.url":
+            given["serial_url"] = str(cfg.serial.url)
+        else:
+            raise ValueError(f"{key}= with resume=: a resume continues the run as it was "
+                             f"configured; it takes only {', '.join(RESUME_KEYS)}")
+    return session.Resumption(**given)
+
+
 def _learning_curve_job(cfg: Any, hydra_cfg: Any, run_dir: Path) -> int:
     """One job of ``+experiment=learning_curves`` (:func:`snnctl.experiments.curves.
     run_learning_curve`); a bad config raises ``ValueError`` before anything runs."""
@@ -115,7 +151,7 @@ def _learning_curve_job(cfg: Any, hydra_cfg: Any, run_dir: Path) -> int:
 def _hydra_start_files(hydra_cfg: Any) -> tuple[str, ...]:
     """What Hydra writes into a job's folder before the job starts: its config folder
     (``.hydra``) and the job's log file."""
-    names = [f"{hydra_cfg.job.name}.log"]
+    names = [f"{hydra_cfg.job.name}.log", RUN_LOCK_FILE]
     if hydra_cfg.output_subdir:
         names.append(str(hydra_cfg.output_subdir))
     return tuple(names)
@@ -238,16 +274,57 @@ def main() -> bool:
     return single == [True] and exit_codes == [0]
 
 
+def _last_value(argv: list[str], key: str) -> str | None:
+    """The value of the last ``key=value`` in ``argv`` (None: not given)."""
+    given = [a.split("=", 1)[1] for a in argv if a.startswith(f"{key}=")]
+    return given[-1] if given else None
+
+
+def _resumed_folder(argv: list[str]) -> Path | None:
+    """The run folder a ``resume=`` in ``argv`` names (None: no resume)."""
+    given = _last_value(argv, "resume")
+    if not given or given == "null":
+        return None
+    folder = Path(given)
+    return folder.parent if folder.is_file() else folder
+
+
 def in_resumed_folder(argv: list[str]) -> list[str]:
     """``argv`` with, for ``resume=RUN``, Hydra's job folder set to the resumed run's own and
     no ``.hydra`` record written over the run's (a resumed run writes into its folder only;
     Hydra's log of the job is appended to the run's)."""
-    given = [a.split("=", 1)[1] for a in argv if a.startswith("resume=")]
-    if not given or not given[-1] or any(a.startswith("hydra.run.dir=") for a in argv):
+    folder = _resumed_folder(argv)
+    if folder is None:
         return argv
-    folder = Path(given[-1])
-    folder = folder.parent if folder.is_file() else folder
     return [*argv, f"hydra.run.dir={folder}", "hydra.output_subdir=null"]
+
+
+def refuse_run_folder(argv: list[str]) -> str | None:
+    """Why the run folder that ``argv`` names may not be written (None: it may), checked
+    before Hydra writes its record into it: another snnctl holds it; a new run's folder
+    already holds a run (Hydra would write its record over that run's); a resume given a
+    folder of its own (``hydra.run.dir=``: a resume writes into its run's folder only)."""
+    if any(a in ("-m", "--multirun") for a in argv):
+        return None
+    resumed = _resumed_folder(argv)
+    given = _last_value(argv, "hydra.run.dir")
+    if resumed is not None and given is not None:
+        return (f"hydra.run.dir={given} with resume={resumed}: a resume writes into its "
+                f"run's folder only")
+    folder = resumed if resumed is not None else Path(given) if given and "${" not in given \
+        else None
+    if folder is None:
+        return None
+    holder = folder_in_use(folder)
+    if holder is not None:
+        return (f"run folder {folder} is in use by a running snnctl (pid {holder}); wait for "
+                f"it to end, or choose another hydra.run.dir")
+    if resumed is None:
+        try:
+            session.refuse_taken(folder)
+        except ValueError as exc:
+            return str(exc)
+    return None
 
 
 def console_main() -> None:
@@ -255,6 +332,10 @@ def console_main() -> None:
     every output written, flushed and closed, exit without the interpreter's teardown of
     torch, numba and the rest (0.3-0.5 s that do nothing for a finished run). A multirun, a
     failure, or a process with other threads still running exits the usual way."""
+    refused = refuse_run_folder(sys.argv[1:])
+    if refused is not None:
+        print(f"snnctl: error: {refused}", file=sys.stderr)
+        sys.exit(EXIT_USAGE)
     sys.argv[1:] = in_resumed_folder(sys.argv[1:])
     if main() and threading.active_count() == 1:
         logging.shutdown()

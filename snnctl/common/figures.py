@@ -10,6 +10,7 @@ from pathlib import Path
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.text import Text
 
 from snnctl.common.io import atomic_write_bytes
 
@@ -31,7 +32,10 @@ def layout(fig: Figure) -> None:
 
 
 def png_bytes(fig: Figure) -> bytes:
-    """``fig`` rendered as a PNG."""
+    """``fig`` rendered as a PNG. Every text is drawn as it is written: labels come from run
+    folders and overrides (``$`` in one is a dollar sign, never TeX for matplotlib to parse)."""
+    for text in fig.findobj(Text):
+        text.set_parse_math(False)
     FigureCanvasAgg(fig)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)

@@ -17,6 +17,7 @@ import io
 import json
 import os
 import pickle
+import stat
 import struct
 import tempfile
 import zipfile
@@ -217,6 +218,49 @@ def file_mode() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return FILE_MODE & ~mask
+
+
+def check_output_file(path: PathLike, force: bool = False) -> Path:
+    """``path`` as a file snnctl may write: a new file in an existing folder, or (``force``) an
+    existing regular file. Anything else is a ``ValueError`` naming it: a folder, a symbolic
+    link (even to a regular file), a device, a FIFO or a socket is never replaced, and an
+    existing file only with ``force``."""
+    p = Path(path)
+    try:
+        st = os.lstat(p)
+    except FileNotFoundError:
+        st = None
+    if st is not None:
+        kind = ("a folder" if stat.S_ISDIR(st.st_mode) else
+                "a symbolic link" if stat.S_ISLNK(st.st_mode) else
+                None if stat.S_ISREG(st.st_mode) else
+                "a FIFO" if stat.S_ISFIFO(st.st_mode) else
+                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
+                "not a regular file")
+        if kind is not None:
+            raise ValueError(f"output {p} is {kind}; only a regular file is written (give a "
+                             f"new file name)")
+        if not force:
+            raise ValueError(f"output {p} already exists; pass --force (force=True) to "
+                             f"overwrite it")
+    if not p.parent.is_dir():
+        raise ValueError(f"output {p} cannot be written: its folder {p.parent} does not exist")
+    return p
+
+
+def remove_stale_temps(folder: PathLike) -> list[Path]:
+    """Remove the temporary files that atomic writes into ``folder`` (and its subfolders,
+    symbolic links not followed) left behind when their process was killed mid-write
+    (``.NAME.*.tmp``). Call it holding the folder's lock, so that no writer of its own is
+    running. Returns the paths removed."""
+    removed = []
+    for root, _dirs, files in os.walk(folder):
+        for name in files:
+            if name.startswith(".") and name.endswith(TEMP_SUFFIX):
+                path = Path(root) / name
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
 
 
 def _atomic(path: PathLike, write: Callable[[Any], Any]) -> Path:

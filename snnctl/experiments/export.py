@@ -54,7 +54,7 @@ import nir
 import numpy as np
 
 from snnctl import __version__
-from snnctl.common.io import atomic_write_bytes
+from snnctl.common.io import atomic_write_bytes, check_output_file
 from snnctl.controllers.bdm_snn import RUN_ONLY_FIELDS
 from snnctl.physics import decision as dp
 from snnctl.runs.checkpoint import checkpoint_path
@@ -418,17 +418,10 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
 
 # --- writing -----------------------------------------------------------------------------------
 def write_nir(graph, out: PathLike, force: bool = False) -> Path:
-    """Write ``graph`` to ``out`` atomically (``nir.write``); an existing ``out`` is only
-    replaced with ``force``. A path that cannot be written is a ``ValueError`` naming it."""
-
-
-    p = Path(out)
-    if p.is_dir():
-        raise ValueError(f"output {p} is a folder; give a file name (e.g. {p / 'controller.nir'})")
-    if p.exists() and not force:
-        raise ValueError(f"output {p} already exists; pass --force (force=True) to overwrite it")
-    if not p.parent.is_dir():
-        raise ValueError(f"output {p} cannot be written: its folder {p.parent} does not exist")
+    """Write ``graph`` to ``out`` atomically (``nir.write``); an existing regular file is only
+    replaced with ``force``, and nothing else ever (:func:`snnctl.common.io.
+    check_output_file`). A path that cannot be written is a ``ValueError`` naming it."""
+    p = check_output_file(out, force)
     buf = io.BytesIO()
     nir.write(buf, graph)
     try:
@@ -441,11 +434,8 @@ def export_run(run: PathLike, out: PathLike, force: bool = False, plate: int = 0
                integration: str = EXACT, dt_s: float = NETWORK_STEP_S) -> Path:
     """Export the trained BDM-SNN of run folder (or ``checkpoint.pt``) ``run`` to the NIR file
     ``out`` (:func:`to_nir`, :func:`write_nir`); returns its path. Errors are ``ValueError``
-    naming the bad path or value."""
-
-    p = Path(out)
-    if p.exists() and not force and not p.is_dir():
-        raise ValueError(f"output {p} already exists; pass --force (force=True) to overwrite it")
+    naming the bad path or value (``out`` is checked before the run is read)."""
+    p = check_output_file(out, force)
     ctrl, ck = _read_trained(run)
     info = {"folder": str(Path(run).resolve()), "checkpoint": str(checkpoint_path(Path(run))),
             "step": int(ck.step), "steps": int(ck.spec.steps), "completed": bool(ck.completed),

@@ -303,5 +303,10 @@ def with_training(spec: RunSpec, run_dir: Path) -> RunSpec:
 
 def run_with_training(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
     """A run with its training phase (``spec.train``; none: just the run): the phase trains
-    (or finds its controller in the cache), then the run's scored steps start from it."""
-    return session.run(with_training(spec, run_dir), run_dir)
+    (or finds its controller in the cache), then the run's scored steps start from it; the
+    run folder is held for both (:func:`snnctl.runs.session.held`)."""
+    if spec.train.steps == 0:
+        return session.run(spec, run_dir)
+    session.refuse_taken(Path(run_dir))
+    with session.held(Path(run_dir)):
+        return session.run(with_training(spec, run_dir), run_dir)

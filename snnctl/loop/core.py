@@ -58,6 +58,11 @@ class LoopOptions:
             if not isinstance(v, int) or isinstance(v, bool) or v < low:
                 raise ValueError(f"{name}={v!r} must be an integer >= {low}")
 
+    def reached(self, step: int, episode: int) -> bool:
+        """Every step, or every episode, asked for is done at ``step`` steps done and the
+        next step in ``episode``."""
+        return step >= self.steps or 0 < self.episodes <= episode
+
 
 @dataclass
 class LoopState:
@@ -123,21 +128,26 @@ class ClosedLoop:
 
     def done(self) -> bool:
         """Every step, or every episode, asked for is done."""
-        s, o = self.state, self.options
-        return s.step >= o.steps or 0 < o.episodes <= s.episode
+        return self.options.reached(self.state.step, self.state.episode)
 
     def run(self) -> bool:
-        """Step until done or a callback asks to stop; returns whether it is done."""
+        """Step until done or a callback asks to stop; returns whether it is done. However
+        the stepping ends (done, a stop, an error, a second Ctrl-C), the plant is made safe
+        first (:meth:`~snnctl.plants.base.Plant.halt`: a real plate levelled), before any
+        callback's end or output."""
         if self.options.learn is not None:
             self.kind.set_learning(self.controller, self.options.learn)
         for cb in self.callbacks:
             cb.on_start(self)
         stop = False
-        while not stop and not self.done():
-            row = self.step()
-            for cb in self.callbacks:
-                cb.on_step(self, row)
-            stop = any(cb.should_stop() for cb in self.callbacks)
+        try:
+            while not stop and not self.done():
+                row = self.step()
+                for cb in self.callbacks:
+                    cb.on_step(self, row)
+                stop = any(cb.should_stop() for cb in self.callbacks)
+        finally:
+            self.plant.halt(self.env)        # (a real plate is levelled before anything else)
         completed = self.done()
         for cb in self.callbacks:
             cb.on_end(self, completed)

@@ -68,6 +68,11 @@ REWARDS = ("paper", "potential")
 FAR_NEG, NEAR_NEG, TARGET, NEAR_POS, FAR_POS = range(5)
 
 
+MAX_BINS = 64
+"""Most entries of ``sliding_edges_m``, ``tilt_bins_rad`` and ``tilt_levels_rad``: the states
+and actions they make size the network (its weight matrices are allocated up front)."""
+
+
 @dataclass(frozen=True)
 class DecisionParams:
     """Thresholds, rewards and decoder magnitudes of the per-axis decision problem."""
@@ -155,8 +160,9 @@ class DecisionParams:
                 vals = tuple(float(x) for x in v)
             except (TypeError, ValueError):
                 raise ValueError(f"{name}={v!r} must be a list of numbers") from None
-            if not vals or not all(np.isfinite(vals)):
-                raise ValueError(f"{name}={v!r} must be a non-empty list of finite numbers")
+            if not vals or not all(np.isfinite(vals)) or len(vals) > MAX_BINS:
+                raise ValueError(f"{name}={v!r} must be a non-empty list of at most "
+                                 f"{MAX_BINS} finite numbers")
             object.__setattr__(self, name, vals)
         if not isinstance(self.predict_delay, bool):
             raise ValueError(f"predict_delay={self.predict_delay!r} must be a bool")

@@ -41,6 +41,11 @@ def _as_pair(name: str, value: Any, allow_none: bool = False) -> Pair | None:
     return (float(items[0]), float(items[1]))
 
 
+MAX_DELAY_STEPS = 1000
+"""Longest command delay ``delay_steps`` accepted, control periods (20 s at 50 Hz; the delay
+line holds one command per period and plate, allocated up front)."""
+
+
 @dataclass(frozen=True)
 class PlantParams:
     """Physical, actuator, sensor, disturbance and episode parameters of one plate.
@@ -169,8 +174,14 @@ class PlantParams:
             raise ValueError(
                 f"friction_map_amplitude={self.friction_map_amplitude!r} must be in [0, 1)")
         if not isinstance(self.delay_steps, int) or isinstance(self.delay_steps, bool) \
-                or self.delay_steps < 0:
-            raise ValueError(f"delay_steps={self.delay_steps!r} must be an integer >= 0")
+                or not 0 <= self.delay_steps <= MAX_DELAY_STEPS:
+            raise ValueError(f"delay_steps={self.delay_steps!r} must be an integer in "
+                             f"[0, {MAX_DELAY_STEPS}]")
+        for k, t in enumerate(self.target_m):
+            if abs(t) >= self.half_width_m:
+                raise ValueError(f"target_m={list(self.target_m)!r}: |{'xy'[k]}| must be < "
+                                 f"half_width_m={self.half_width_m!r} (the target lies on "
+                                 f"the plate)")
         if self.axes not in (1, 2) or isinstance(self.axes, bool):
             raise ValueError(f"axes={self.axes!r} must be 2 (the plate) or 1 (a ball-and-beam)")
         if not isinstance(self.friction_map_seed, int) or isinstance(self.friction_map_seed, bool):

@@ -95,6 +95,10 @@ class Checkpoint:
     wall_s: float = 0.0
     """Wall time of the run's steps so far, over all its segments (a resumed run adds its
     own), s."""
+    trained: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """What the controller was trained with before the run's first step
+    (``train_env_steps``, ``train_wall_s``: :func:`snnctl.runs.session.trained_before`);
+    empty in a checkpoint from before it was kept (read as not known)."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.step <= self.spec.steps:

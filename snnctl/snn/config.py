@@ -24,6 +24,12 @@ STATE_SPACES = (9, 10)
 DTYPES = ("float32", "float64")
 
 
+MAX_DECISION_STEPS = 1000
+"""Longest decision accepted (``max_steps``, ``count_window_steps``, ``feedback_steps``),
+network steps: a recorded decision's spike raster is allocated up front for that many steps
+(the default decision is bounded by 40)."""
+
+
 @dataclass(frozen=True)
 class BDMSNNConfig:
     """Every constant of the BDM-SNN controller (network, readout, exploration, learning)."""
@@ -196,8 +202,10 @@ class BDMSNNConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be > 0")
         for name, low in (("max_steps", 1), ("count_window_steps", 1), ("feedback_steps", 0)):
             v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < low:
-                raise ValueError(f"{name}={v!r} must be an integer >= {low}")
+            if not isinstance(v, int) or isinstance(v, bool) \
+                    or not low <= v <= MAX_DECISION_STEPS:
+                raise ValueError(f"{name}={v!r} must be an integer in [{low}, "
+                                 f"{MAX_DECISION_STEPS}]")
         if not 0 <= self.w_min <= min(self.w_d1_init, self.w_d2_init):
             raise ValueError(f"need 0 <= w_min <= w_d1_init, w_d2_init; got w_min={self.w_min!r}")
         if self.w_d1_init > self.w_max:
