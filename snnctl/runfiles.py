@@ -19,6 +19,8 @@ import dataclasses
 import io
 import json
 import math
+import re
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from snnctl.common.io import PathLike, atomic_write_bytes, atomic_write_json, atomic_write_text
+from snnctl.common import safezip
+from snnctl.common.io import (
+    PathLike,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    read_user_file,
+)
 from snnctl.metrics import META_KEYS
 
 TRAJECTORY_FILE = "trajectory.csv"
@@ -41,6 +50,21 @@ HYDRA_DIR = ".hydra"
 RASTERS_FILE = "spike_rasters.npz"
 """The spike rasters a run logged to TensorBoard (NumPy ``.npz``, no pickle: one bool array
 ``s<step>_<population>`` (T, n) per raster and population)."""
+RASTER_MEMBER = re.compile(r"s[0-9]{1,12}_[^/]{1,100}\.npy")
+"""Name of a raster's member in :data:`RASTERS_FILE` (``numpy.savez`` adds ``.npy``)."""
+MAX_RASTER_BYTES = 64 << 20
+"""Largest raster array read (bytes of its ``.npy``: one bool per network step and neuron; a
+decision's raster is some 10 kB), 64 MiB."""
+MAX_RASTERS_BYTES = 512 << 20
+"""Largest :data:`RASTERS_FILE` read, and largest sum of its arrays, 512 MiB."""
+RASTER_LIMITS = safezip.ArchiveLimits(
+    member_limit=lambda name: MAX_RASTER_BYTES if RASTER_MEMBER.fullmatch(name) else None,
+    max_total_bytes=MAX_RASTERS_BYTES, kind="a spike-raster file",
+    max_ratio=safezip.DEFLATE_MAX_RATIO)
+"""What :func:`read_rasters` accepts: raster arrays only, each within its size (sparse spikes
+deflate almost as well as zeros, so only the sizes bound them)."""
+NPY_VERSIONS = ((1, 0), (2, 0))
+"""``.npy`` format versions read (numpy writes 1.0, or 2.0 for a header past 64 kB)."""
 INT_COLUMNS = ("step", "episode", "env", "state", "state_x", "state_y", "action")
 """Columns stored as integers."""
 BOOL_COLUMNS = ("in_target", "predicted", "failed", "done", "decided")
@@ -267,10 +291,45 @@ def write_rasters(path: PathLike, rasters: Mapping[int, Mapping[str, np.ndarray]
 
 
 def read_rasters(path: PathLike) -> dict[int, dict[str, np.ndarray]]:
-    """The rasters of :func:`write_rasters` (read without pickles), in step order."""
+    """The rasters of :func:`write_rasters` (read without pickles, within
+    :data:`RASTER_LIMITS`: every member checked from the archive's directory, then read
+    streamed within its limit), in step order. A file that is not one is a ``ValueError``
+    (:class:`~snnctl.common.io.CheckpointError` or
+    :class:`~snnctl.common.safezip.ZipRefused`) saying why in one line."""
+    data = read_user_file(path, MAX_RASTERS_BYTES)
     out: dict[int, dict[str, np.ndarray]] = {}
-    with np.load(Path(path), allow_pickle=False) as data:
-        for key in data.files:
-            step, _, pop = key[1:].partition("_")
-            out.setdefault(int(step), {})[pop] = np.asarray(data[key], dtype=bool)
+    try:
+        archive = safezip.open_archive(data, RASTER_LIMITS)
+        for name in archive.namelist():
+            step, _, pop = name[1:-len(".npy")].partition("_")
+            blob = safezip.read_member(archive, name, MAX_RASTER_BYTES)
+            out.setdefault(int(step), {})[pop] = _npy_bool(blob, name)
+    except safezip.ZipRefused as exc:
+        raise safezip.ZipRefused(f"{path}: {exc}") from None
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError) as exc:
+        raise safezip.ZipRefused(f"{path}: not a readable spike-raster file "
+                                 f"({' '.join(str(exc).split())})") from None
     return dict(sorted(out.items()))
+
+
+def _npy_bool(blob: bytes, name: str) -> np.ndarray:
+    """The bool array of the ``.npy`` bytes ``blob``: its header is read first, and its
+    shape must account for exactly the bytes that follow (nothing is allocated for a shape
+    the data does not hold)."""
+    stream = io.BytesIO(blob)
+    try:
+        version = np.lib.format.read_magic(stream)
+        if version not in NPY_VERSIONS:
+            raise ValueError(f".npy format version {version}; {NPY_VERSIONS} are read")
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read_header(stream)
+    except ValueError as exc:
+        raise safezip.ZipRefused(f"member {name!r} is not a .npy array ({exc})") from None
+    count = math.prod(shape)
+    offset = stream.tell()
+    if dtype != np.dtype(bool) or count != len(blob) - offset:
+        raise safezip.ZipRefused(f"member {name!r} is not a bool raster holding its shape "
+                                 f"{shape} ({dtype}, {len(blob) - offset} bytes of data)")
+    array = np.frombuffer(blob, dtype=bool, count=count, offset=offset)
+    return array.reshape(shape, order="F" if fortran else "C").copy()

@@ -28,7 +28,7 @@ import torch
 
 from snnctl.baselines.ppo_config import MODEL_FILE
 from snnctl.baselines.ppo_kind import ppo_cache_path
-from snnctl.common import plaindata
+from snnctl.common import cache_entries, plaindata
 from snnctl.common.io import CheckpointError, safe_torch_load
 from snnctl.envs import BallOnPlateEnv, DecisionParams, PlantParams
 from snnctl.metrics import MetricsParams
@@ -102,6 +102,11 @@ def format_1_names():
             stubs.setdefault(module, types.ModuleType(module))
         if module in stubs:
             setattr(stubs[module], name, cls)
+    for module in list(stubs):            # (and their parents: "baselines" of "baselines.ppo")
+        parent = module.rpartition(".")[0]
+        while parent and parent not in sys.modules and parent not in stubs:
+            stubs[parent] = types.ModuleType(parent)
+            parent = parent.rpartition(".")[0]
     sys.modules.update(stubs)
     try:
         yield
@@ -268,8 +273,10 @@ def test_ppo_cache_refuses_a_payload_without_running_it(tmp_path):
     buf = io.BytesIO()
     torch.save({"weight": Payload(marker)}, buf)
     good = untrained_model_bytes(s.ppo, tmp_path)
-    cache.write_bytes(rewritten_zip(good, {"data": sb3_payload_data(marker),
-                                           POLICY_FILE: buf.getvalue()}))
+    # With a record of its hash (as if whoever planted it forged that too: a planted entry
+    # without one is never read, tests/test_hostile_models.py), snnctl's reader refuses it.
+    cache_entries.write_entry(cache, rewritten_zip(good, {"data": sb3_payload_data(marker),
+                                                          POLICY_FILE: buf.getvalue()}))
     with pytest.raises(CheckpointError) as info:
         runner.run(s, tmp_path / "run")
     assert not marker.exists() and not (tmp_path / "run").exists()
@@ -278,8 +285,9 @@ def test_ppo_cache_refuses_a_payload_without_running_it(tmp_path):
 
 
 def test_ppo_model_data_entry_is_never_read(tmp_path):
-    """A cached model whose SB3 ``data`` entry is a payload loads from its weights and record
-    alone: the run completes, the payload never runs, the run folder gets the same bytes."""
+    """A cached model (with its hash record) whose SB3 ``data`` entry is a payload loads from
+    its weights and record alone: the run completes, the payload never runs, and the run
+    folder gets a model written afresh from the weights, not the cached bytes."""
     from snnctl.baselines.ppo import PPOController
 
     marker = tmp_path / "pwned"
@@ -287,10 +295,12 @@ def test_ppo_model_data_entry_is_never_read(tmp_path):
     cache = ppo_cache_path(s)
     cache.parent.mkdir(parents=True)
     plain = untrained_model_bytes(s.ppo, tmp_path)
-    cache.write_bytes(rewritten_zip(plain, {"data": sb3_payload_data(marker)}))
+    payload = sb3_payload_data(marker)
+    cache_entries.write_entry(cache, rewritten_zip(plain, {"data": payload}))
     runner.run(s, tmp_path / "run")
     assert not marker.exists()
-    assert (tmp_path / "run" / MODEL_FILE).read_bytes() == cache.read_bytes()
+    written = (tmp_path / "run" / MODEL_FILE).read_bytes()
+    assert written != cache.read_bytes() and payload not in written
     obs = np.random.default_rng(0).normal(scale=[0.04, 0.04, 0.2, 0.2], size=(16, 4))
     (tmp_path / "plain.zip").write_bytes(plain)
     np.testing.assert_array_equal(PPOController.load(cache).predict(obs),

@@ -20,6 +20,15 @@ running code named in the file. :func:`save_model` writes SB3's zip plus
 :data:`RECORD_FILE`, snnctl's JSON record of the :class:`PPOConfig`; :func:`read_model` reads
 only that record and the policy weights (``policy.pth``, ``torch.load(weights_only=True)``)
 and rebuilds the model from the config with :func:`make_model`. ``data`` is never read.
+
+Sizes are checked before anything is decompressed or built (:func:`read_model_parts`): the zip
+may hold only SB3's members and the record, each within :data:`MODEL_MEMBER_BYTES` and a
+compression ratio (checked from the zip's directory, :mod:`snnctl.common.safezip`); the record's
+config is validated (its networks and buffers within the limits of
+:mod:`snnctl.baselines.ppo_config`) before ``policy.pth`` is read, streamed, within what that
+config's networks need; only then is a policy of that validated shape built. A model that a
+run takes from elsewhere (the cache) is written into the run folder afresh from its weights
+(:func:`save_model`), never copied.
 """
 
 from __future__ import annotations
@@ -43,10 +52,18 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 
-from snnctl.baselines.ppo_config import ACTIVATIONS, MODEL_FILE, REWARDS, PPOConfig
-from snnctl.common import plaindata
+from snnctl.baselines.ppo_config import (
+    ACTIVATIONS,
+    MAX_PARAMETERS,
+    MODEL_FILE,
+    REWARDS,
+    PPOConfig,
+    parameter_count,
+)
+from snnctl.common import plaindata, safezip
 from snnctl.common.io import (
     CheckpointError,
+    TorchArchiveLimits,
     atomic_write_bytes,
     one_line,
     read_user_file,
@@ -71,6 +88,42 @@ MAX_RECORD_BYTES = 1_000_000
 """Largest :data:`RECORD_FILE` read (a config is a few kB; a bigger one is not snnctl's)."""
 POLICY_FILE = "policy.pth"
 """SB3's entry of the policy weights (a ``torch.save`` state dict) in the zip."""
+OPTIMIZER_FILE = "policy.optimizer.pth"
+"""SB3's entry of the optimizer's state (never read: a loaded model does not train on)."""
+MAX_BYTES_PER_PARAMETER = 8
+"""Bytes a parameter may take in :data:`POLICY_FILE` (float64 at most; SB3 saves float32)."""
+TORCH_ARCHIVE_OVERHEAD_BYTES = 1 << 20
+"""Bytes of a ``torch.save`` archive beyond its tensors (pickle, headers, 64-byte alignment
+of each tensor; a few kB for SB3's policies), 1 MiB."""
+POLICY_PICKLE_BYTES = 1 << 20
+"""Largest pickle in :data:`POLICY_FILE` (it names each tensor of the state dict: some 2 kB
+for the baseline's), 1 MiB."""
+SB3_DATA_BYTES = 4 << 20
+"""Largest SB3 ``data`` entry (JSON of its settings and cloudpickled objects, some 13 kB;
+never read, only its declared size is checked), 4 MiB."""
+SB3_SMALL_BYTES = 64 << 10
+"""Largest of SB3's small entries (its version, the system info, ``pytorch_variables.pth``:
+a few hundred bytes to about 1 kB), 64 KiB."""
+MODEL_MEMBER_BYTES = {
+    RECORD_FILE: MAX_RECORD_BYTES,
+    POLICY_FILE: MAX_PARAMETERS * MAX_BYTES_PER_PARAMETER + TORCH_ARCHIVE_OVERHEAD_BYTES,
+    OPTIMIZER_FILE: 2 * MAX_PARAMETERS * MAX_BYTES_PER_PARAMETER + TORCH_ARCHIVE_OVERHEAD_BYTES,
+    "data": SB3_DATA_BYTES,
+    "pytorch_variables.pth": SB3_SMALL_BYTES,
+    "_stable_baselines3_version": SB3_SMALL_BYTES,
+    "system_info.txt": SB3_SMALL_BYTES,
+}
+"""The members a model zip may hold (what SB3's ``save`` writes, and snnctl's record) and the
+largest uncompressed size of each, bytes: the weights of :data:`~snnctl.baselines.ppo_config.
+MAX_PARAMETERS` parameters, the optimizer's two moments of each. Any other member is
+refused by name."""
+MAX_MODEL_FILE_BYTES = sum(MODEL_MEMBER_BYTES.values())
+"""Largest model zip read (all its members at their limits; about 100 MiB)."""
+MODEL_LIMITS = safezip.ArchiveLimits(member_limit=safezip.table(MODEL_MEMBER_BYTES),
+                                     max_total_bytes=MAX_MODEL_FILE_BYTES,
+                                     kind="a stable-baselines3 model saved by snnctl")
+"""What :func:`read_model` accepts in a model zip, checked from its directory before anything
+is decompressed (:mod:`snnctl.common.safezip`)."""
 
 
 class ScaledObsExtractor(BaseFeaturesExtractor):
@@ -264,8 +317,11 @@ class PPOController:
 
     name = "ppo"
 
-    def __init__(self, model: PPO, training: Mapping[str, Any] | None = None):
+    def __init__(self, model: PPO, training: Mapping[str, Any] | None = None,
+                 config: PPOConfig | None = None):
         self.model = model
+        self.config = config
+        """The :class:`PPOConfig` the model was built from (None: not known)."""
         self.training_curve: list[tuple[int, float, float]] = []
         """``(num_timesteps, pos_error_mm, time_in_target)`` per training rollout, if known."""
         self.training: dict[str, Any] | None = dict(training) if training else None
@@ -278,23 +334,25 @@ class PPOController:
              decision: dp.DecisionParams | None = None) -> PPOController:
         """Load a model saved by :func:`train_ppo` (``run_dir/ppo_model.zip``) on the CPU,
         without unpickling anything (:func:`read_model`; ``config`` serves a zip without
-        snnctl's record). Any problem is a :class:`~snnctl.common.io.CheckpointError`."""
-        return cls.from_model_data(read_user_file(path), path, config, plant, decision)
+        snnctl's record). Any problem is a :class:`~snnctl.common.io.CheckpointError`; a file
+        of more than :data:`MAX_MODEL_FILE_BYTES` is refused before it is read."""
+        return cls.from_model_data(read_user_file(path, MAX_MODEL_FILE_BYTES), path, config,
+                                   plant, decision)
 
     @classmethod
     def from_model_data(cls, data: bytes, path: Path, config: PPOConfig | None = None,
                         plant: PlantParams | None = None,
                         decision: dp.DecisionParams | None = None) -> PPOController:
         """:meth:`load` of the bytes ``data`` of the model file ``path``."""
-        return cls(read_model(data, path, config, plant, decision),
-                   training=read_training_record(data))
+        model, used, training = read_model_parts(data, path, config, plant, decision)
+        return cls(model, training=training, config=used)
 
     @classmethod
     def from_config(cls, config: PPOConfig, plant: PlantParams | None = None,
                     decision: dp.DecisionParams | None = None) -> PPOController:
         """An untrained policy of ``config``'s architecture (for :meth:`load_state_dict`)."""
         return cls(make_model(plant or PlantParams(), decision or dp.DecisionParams(), config,
-                              seeded=False))
+                              seeded=False), config=config)
 
     def reset(self, batch: int = 1, seed: int | None = None) -> None:
         pass
@@ -383,7 +441,7 @@ def train_ppo(plant: PlantParams, decision: dp.DecisionParams, config: PPOConfig
         save_model(model, run_dir / MODEL_FILE, config, training=training)
     finally:
         torch.set_num_threads(threads)
-    controller = PPOController(model, training=training)
+    controller = PPOController(model, training=training, config=config)
     controller.training_curve = list(metrics.curve)
     return controller
 
@@ -407,17 +465,22 @@ def save_model(model: BaseAlgorithm, path: Path, config: PPOConfig,
 
 def read_training_record(data: bytes) -> dict[str, Any] | None:
     """The ``training`` entry (``env_steps``, ``wall_s``) of snnctl's record in the model zip
-    ``data``; None when there is none or it is not well formed (an older model: its training
-    is not known)."""
+    ``data``; None when there is none, it is not well formed (an older model: its training
+    is not known) or the zip is refused (:data:`MODEL_LIMITS`)."""
     try:
-        archive = zipfile.ZipFile(io.BytesIO(data))
-        if RECORD_FILE not in archive.namelist() \
-                or archive.getinfo(RECORD_FILE).file_size > MAX_RECORD_BYTES:
+        archive = safezip.open_archive(data, MODEL_LIMITS)
+        if RECORD_FILE not in archive.namelist():
             return None
-        record = json.loads(archive.read(RECORD_FILE).decode("utf-8"))
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, UnicodeDecodeError,
-            json.JSONDecodeError, RecursionError):
+        record = json.loads(safezip.read_member(archive, RECORD_FILE, MAX_RECORD_BYTES)
+                            .decode("utf-8"))
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError,
+            RecursionError):   # (ValueError: refused by the limits, not UTF-8, not JSON)
         return None
+    return _training_entry(record)
+
+
+def _training_entry(record: Any) -> dict[str, Any] | None:
+    """The well-formed ``training`` entry of a parsed record, or None."""
     training = record.get("training") if isinstance(record, dict) else None
     if not isinstance(training, dict):
         return None
@@ -428,6 +491,13 @@ def read_training_record(data: bytes) -> dict[str, Any] | None:
     return {"env_steps": steps, "wall_s": float(wall)}
 
 
+def policy_bytes_limit(config: PPOConfig) -> int:
+    """Largest :data:`POLICY_FILE` of a model of ``config``'s networks: its parameters at
+    :data:`MAX_BYTES_PER_PARAMETER` each, plus :data:`TORCH_ARCHIVE_OVERHEAD_BYTES`."""
+    return (parameter_count(config.net_arch_pi, config.net_arch_vf) * MAX_BYTES_PER_PARAMETER
+            + TORCH_ARCHIVE_OVERHEAD_BYTES)
+
+
 def read_model(data: bytes, path: Path, config: PPOConfig | None = None,
                plant: PlantParams | None = None,
                decision: dp.DecisionParams | None = None) -> PPO:
@@ -436,38 +506,34 @@ def read_model(data: bytes, path: Path, config: PPOConfig | None = None,
     The architecture comes from the zip's :data:`RECORD_FILE` (or, for a zip without one, an
     older snnctl's, from ``config``); the weights from ``policy.pth``, read with
     ``torch.load(weights_only=True)`` and loaded strictly. SB3's ``data`` entry (cloudpickled
-    objects) is never read. ``plant``/``decision`` set the spaces of the model's (unused)
+    objects) is never read. Sizes are checked before anything is decompressed or built
+    (:func:`read_model_parts`). ``plant``/``decision`` set the spaces of the model's (unused)
     training env. Every problem is a :class:`~snnctl.common.io.CheckpointError` of ``path``.
     """
-    try:
-        archive = zipfile.ZipFile(io.BytesIO(data))
-        names = set(archive.namelist())
-        if POLICY_FILE not in names:
-            raise CheckpointError(path, f"not a stable-baselines3 model: no {POLICY_FILE} in "
-                                        f"the zip")
-        if RECORD_FILE in names:
-            if archive.getinfo(RECORD_FILE).file_size > MAX_RECORD_BYTES:
-                raise CheckpointError(path, f"{RECORD_FILE} is larger than {MAX_RECORD_BYTES} "
-                                            f"bytes: not snnctl's record")
-            record = json.loads(archive.read(RECORD_FILE).decode("utf-8"))
-            if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT \
-                    or record.get("version") != RECORD_VERSION:
-                raise CheckpointError(path, f"{RECORD_FILE} is not snnctl's PPO record format "
-                                            f"{RECORD_FORMAT!r} version {RECORD_VERSION}")
-            config = plaindata.from_plain(record.get("ppo"), PPOConfig, "ppo")
-        elif config is None:
-            raise CheckpointError(path, f"no {RECORD_FILE} (not written by snnctl) and no PPO "
-                                        f"config given to rebuild its policy from")
-        policy_bytes = archive.read(POLICY_FILE)
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError) as exc:
-        raise CheckpointError(path, f"not a readable zip archive ({len(data)} bytes; truncated, "
-                                    f"damaged or another kind of file: {one_line(exc)})") \
-            from None
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise CheckpointError(path, f"{RECORD_FILE} is not JSON ({one_line(exc)})") from None
-    except plaindata.PlainDataError as exc:
-        raise CheckpointError(path, f"{RECORD_FILE}: {exc}") from None
-    weights = safe_torch_load(policy_bytes, path, what=POLICY_FILE)
+    return read_model_parts(data, path, config, plant, decision)[0]
+
+
+def read_model_parts(data: bytes, path: Path, config: PPOConfig | None = None,
+                     plant: PlantParams | None = None,
+                     decision: dp.DecisionParams | None = None
+                     ) -> tuple[PPO, PPOConfig, dict[str, Any] | None]:
+    """:func:`read_model`, with the :class:`PPOConfig` the model was built from and its
+    training record (:func:`read_training_record`).
+
+    In this order: the zip's directory against :data:`MODEL_LIMITS` (only SB3's members and
+    snnctl's record, each within its size and compression ratio, nothing decompressed); the
+    record, read streamed within :data:`MAX_RECORD_BYTES`, and its config validated (network
+    and buffer sizes within :mod:`~snnctl.baselines.ppo_config`'s limits); ``policy.pth``
+    within :func:`policy_bytes_limit` of that config, read streamed and loaded as plain
+    tensors; and only then a policy of the validated shape is built and the tensors loaded
+    into it.
+    """
+    config, training, policy_bytes = _model_members(data, path, config)
+    weights = safe_torch_load(policy_bytes, path, what=POLICY_FILE,
+                              limits=TorchArchiveLimits(
+                                  max_pickle_bytes=POLICY_PICKLE_BYTES,
+                                  max_tensor_bytes=len(policy_bytes),
+                                  max_total_bytes=len(policy_bytes)))
     if not isinstance(weights, dict) or not all(
             isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in weights.items()):
         raise CheckpointError(path, f"{POLICY_FILE} is not a state dict of tensors")
@@ -479,4 +545,51 @@ def read_model(data: bytes, path: Path, config: PPOConfig | None = None,
         raise CheckpointError(path, f"the policy weights do not fit the PPO config "
                                     f"(net_arch_pi={config.net_arch_pi}, net_arch_vf="
                                     f"{config.net_arch_vf}): {one_line(exc)[:300]}") from None
-    return model
+    return model, config, training
+
+
+def _model_members(data: bytes, path: Path, config: PPOConfig | None
+                   ) -> tuple[PPOConfig, dict[str, Any] | None, bytes]:
+    """(the validated config, the training record, the bytes of ``policy.pth``) of the model
+    zip ``data``; nothing else of it is decompressed (:func:`read_model_parts`)."""
+    training = None
+    try:
+        archive = safezip.open_archive(data, MODEL_LIMITS)
+        names = set(archive.namelist())
+        if POLICY_FILE not in names:
+            raise CheckpointError(path, f"not a stable-baselines3 model: no {POLICY_FILE} in "
+                                        f"the zip")
+        if RECORD_FILE in names:
+            record = json.loads(safezip.read_member(archive, RECORD_FILE, MAX_RECORD_BYTES)
+                                .decode("utf-8"))
+            if not isinstance(record, dict) or record.get("format") != RECORD_FORMAT \
+                    or record.get("version") != RECORD_VERSION:
+                raise CheckpointError(path, f"{RECORD_FILE} is not snnctl's PPO record format "
+                                            f"{RECORD_FORMAT!r} version {RECORD_VERSION}")
+            config = plaindata.from_plain(record.get("ppo"), PPOConfig, "ppo")
+            training = _training_entry(record)
+        elif config is None:
+            raise CheckpointError(path, f"no {RECORD_FILE} (not written by snnctl) and no PPO "
+                                        f"config given to rebuild its policy from")
+        limit = policy_bytes_limit(config)
+        declared = archive.getinfo(POLICY_FILE).file_size
+        if declared > limit:
+            raise CheckpointError(path, f"refused: {POLICY_FILE} declares {declared} bytes; "
+                                        f"the networks of its config (net_arch_pi="
+                                        f"{list(config.net_arch_pi)}, net_arch_vf="
+                                        f"{list(config.net_arch_vf)}) need at most {limit}")
+        return config, training, safezip.read_member(archive, POLICY_FILE, limit)
+    except safezip.NotAZip as exc:
+        raise CheckpointError(path, f"not a readable zip archive ({len(data)} bytes; "
+                                    f"truncated, damaged or another kind of file: {exc})") \
+            from None
+    except safezip.ZipRefused as exc:
+        raise CheckpointError(path, f"refused: {exc}") from None
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError) as exc:
+        raise CheckpointError(path, f"not a readable zip archive ({len(data)} bytes; truncated, "
+                                    f"damaged or another kind of file: {one_line(exc)})") \
+            from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise CheckpointError(path, f"{RECORD_FILE} is not JSON ({one_line(exc)})") from None
+    except plaindata.PlainDataError as exc:
+        raise CheckpointError(path, f"{RECORD_FILE}: {exc}") from None

@@ -3,9 +3,16 @@
 Built fresh, PPO trains (``ppo.total_timesteps`` env steps on the run's plate, :func:`snnctl.
 baselines.ppo.train_ppo`), or takes the model trained for the same (plant, task, PPO config)
 from ``ppo_cache_dir``; loaded, it reads a PPO run folder's ``ppo_model.zip`` or a model file
-with snnctl's own reader (nothing unpickled). On an episodic plant (CartPole) a PPO run is its
-training: every training step is a trajectory row and the episodes' returns score it
-(:meth:`PPOKind.train_as_run`).
+with snnctl's own reader (nothing unpickled, sizes checked first).
+
+The cache holds only entries snnctl wrote (:mod:`snnctl.common.cache_entries`: each model with
+a record of its SHA-256); a model without a record, or whose bytes are not the recorded ones,
+is ignored (logged) and PPO trains again. A cached model is read like any handed-in file, and
+the run's ``ppo_model.zip`` is written fresh from its weights (:func:`snnctl.baselines.ppo.
+save_model`), never copied: no byte of a file from outside reaches the run folder.
+
+On an episodic plant (CartPole) a PPO run is its training: every training step is a
+trajectory row and the episodes' returns score it (:meth:`PPOKind.train_as_run`).
 
 This module is light (the schema and the registry read it at start-up); stable-baselines3
 (about 0.3 s to import) is imported by the methods that train or load a model.
@@ -17,14 +24,18 @@ import hashlib
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from snnctl.baselines.ppo_config import MODEL_FILE
-from snnctl.common.io import CheckpointError, atomic_write_bytes, read_user_file
+from snnctl.common import cache_entries
+from snnctl.common.io import CheckpointError
 from snnctl.common.locks import cache_lock
 from snnctl.common.terminal import want_bar
 from snnctl.controllers.base import Controller, ControllerKind
 from snnctl.spec import RunSpec
+
+if TYPE_CHECKING:  # (for annotations only: importing it imports SB3)
+    from snnctl.baselines.ppo import PPOController
 
 log = logging.getLogger("snnctl")
 
@@ -39,6 +50,26 @@ def ppo_cache_path(spec: RunSpec) -> Path | None:
         return None
     key = hashlib.sha256(repr((spec.plant, spec.task, spec.ppo)).encode()).hexdigest()
     return Path(spec.ppo_cache_dir) / f"ppo_{key[:CACHE_KEY_CHARS]}.zip"
+
+
+def cached_model(spec: RunSpec, cache: Path | None) -> PPOController | None:
+    """The model cached for ``spec`` at ``cache``, read without unpickling (None: no cache,
+    no entry, or an entry that is ignored, logged: not one snnctl wrote, or of another PPO
+    config than ``spec.ppo``). A recorded entry that snnctl's reader refuses is a
+    :class:`~snnctl.common.io.CheckpointError`."""
+    if cache is None:
+        return None
+    ppo = _sb3()
+    data = cache_entries.read_entry(cache, ppo.MAX_MODEL_FILE_BYTES)
+    if data is None:
+        return None
+    ctrl = ppo.PPOController.from_model_data(data, cache, config=spec.ppo, plant=spec.plant,
+                                             decision=spec.task)
+    if ctrl.config != spec.ppo:
+        log.warning("cache: ignoring %s (its PPO config is not this run's); it is made again",
+                    cache)
+        return None
+    return ctrl
 
 
 def model_path(path: str | Path) -> Path:
@@ -82,23 +113,23 @@ class PPOKind(ControllerKind):
             raise ValueError("controller=ppo needs its ppo config (the ppo group)")
 
     def build(self, spec: RunSpec, run_dir: Path | None) -> Controller:
-        """Train PPO on the run's plant into ``run_dir`` (or take the cached model of the same
-        settings, loaded like any model a user hands in before its bytes are copied)."""
+        """Train PPO on the run's plant into ``run_dir``, or take the cached model of the same
+        settings (one snnctl wrote: :func:`cached_model`), whose weights are saved afresh as
+        the run's ``ppo_model.zip``."""
         if run_dir is None:
             raise ValueError("training PPO needs a run folder")
         cache = ppo_cache_path(spec)
         with cache_lock(cache):  # parallel jobs of a sweep: one trains, the others wait for it
-            if cache is not None and cache.is_file():
-                data = read_user_file(cache)
-                ctrl = _sb3().PPOController.from_model_data(data, cache, config=spec.ppo,
-                                                     plant=spec.plant, decision=spec.task)
-                atomic_write_bytes(Path(run_dir) / MODEL_FILE, data)
+            ctrl = cached_model(spec, cache)
+            if ctrl is not None:
+                _sb3().save_model(ctrl.model, Path(run_dir) / MODEL_FILE, ctrl.config,
+                                  training=ctrl.training)
                 log.info("PPO: reusing the trained model %s", cache)
                 return ctrl
             ctrl = _sb3().train_ppo(spec.plant, spec.task, spec.ppo, run_dir,
-                             progress_bar=want_bar(spec.progress))
+                                    progress_bar=want_bar(spec.progress))
             if cache is not None:
-                atomic_write_bytes(cache, (Path(run_dir) / MODEL_FILE).read_bytes())
+                cache_entries.write_entry(cache, (Path(run_dir) / MODEL_FILE).read_bytes())
         return ctrl
 
     def restore(self, spec: RunSpec) -> Controller:

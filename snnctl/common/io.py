@@ -9,6 +9,14 @@ Reads: a checkpoint or model a user names is data, never code. :func:`read_user_
 is an intact ``torch.save`` archive, and turn every way it can be wrong (missing, empty,
 truncated, damaged, another kind of file, pickled objects) into one :class:`CheckpointError`
 whose message is one line: ``checkpoint PATH: <what is wrong>``.
+
+Sizes are checked before anything is allocated for them: :func:`read_user_file` reads at most
+``max_bytes`` (:data:`MAX_USER_FILE_BYTES` unless the caller says less), and
+:func:`safe_torch_load` checks the archive's directory against :class:`TorchArchiveLimits`
+(only the members ``torch.save`` writes, all stored uncompressed, each within its size limit;
+:mod:`snnctl.common.safezip`) before ``torch.load`` runs, and refuses a loaded tensor that
+claims more elements than its stored bytes hold (a zero-stride view that would expand on its
+first copy).
 """
 
 from __future__ import annotations
@@ -17,16 +25,20 @@ import io
 import json
 import os
 import pickle
+import re
 import struct
 import tempfile
 import zipfile
 import zlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
 import torch
+
+from snnctl.common import safezip
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -84,18 +96,33 @@ def one_line(text: Any) -> str:
     return " ".join(str(text).split())
 
 
-def read_user_file(path: PathLike) -> bytes:
-    """The bytes of a file the user named; a missing, unreadable or empty one is a
-    :class:`CheckpointError`."""
+MAX_USER_FILE_BYTES = 2 << 30
+"""Default largest file :func:`read_user_file` reads (2 GiB): the file is read into memory
+whole (and a checkpoint's tensors are copied once more by ``torch.load``), so a file past it
+is refused before a byte is read. snnctl's largest files, checkpoints of long training runs,
+grow by about 0.2 kB per recorded step: 2 GiB is some ten million steps."""
+
+
+def read_user_file(path: PathLike, max_bytes: int = MAX_USER_FILE_BYTES) -> bytes:
+    """The bytes of a file the user named; a missing, unreadable or empty one, or one of more
+    than ``max_bytes`` bytes (checked before reading, and while reading: a file that grows
+    is cut off), is a :class:`CheckpointError`."""
     p = Path(path)
     if p.is_dir():
         raise CheckpointError(p, "is a folder, not a file")
     try:
-        data = p.read_bytes()
+        with open(p, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size > max_bytes:
+                raise CheckpointError(p, f"is {size} bytes; files of at most {max_bytes} "
+                                         f"bytes are read here")
+            data = f.read(max_bytes + 1)
     except FileNotFoundError:
         raise CheckpointError(p, "no such file") from None
     except OSError as exc:
         raise CheckpointError(p, f"cannot be read ({exc.strerror or exc})") from None
+    if len(data) > max_bytes:
+        raise CheckpointError(p, f"grew past {max_bytes} bytes while it was read; refused")
     if not data:
         raise CheckpointError(p, "the file is empty (0 bytes)")
     return data
@@ -103,34 +130,81 @@ def read_user_file(path: PathLike) -> bytes:
 
 TORCH_PICKLE = "data.pkl"
 """Name of the pickle inside a ``torch.save`` archive (under the archive's top folder)."""
+TORCH_TENSOR_MEMBER = re.compile(r"data/[0-9]{1,9}")
+"""Members of a ``torch.save`` archive holding tensor storages (under its top folder)."""
+TORCH_SMALL_MEMBERS = ("byteorder", "version", ".format_version", ".storage_alignment",
+                       ".data/version", ".data/serialization_id")
+"""The other members ``torch.save`` writes (under the archive's top folder): a few bytes each."""
+TORCH_SMALL_MEMBER_BYTES = 1024
+"""Largest :data:`TORCH_SMALL_MEMBERS` member (they hold a word or a 40-digit id)."""
+TORCH_ARCHIVE_KIND = "a torch.save archive"
+"""What refusals call a ``torch.save`` archive."""
+MAX_TORCH_PICKLE_BYTES = 64 << 20
+"""Default largest ``data.pkl`` (64 MiB): the pickle names the tensors and holds the plain
+data around them (a run checkpoint's JSON text is some 20 kB)."""
 
 
-def safe_torch_load(data: bytes, path: PathLike, what: str = "") -> Any:
+@dataclass(frozen=True)
+class TorchArchiveLimits:
+    """Sizes a ``torch.save`` archive may have (bytes), checked before ``torch.load``."""
+
+    max_pickle_bytes: int = MAX_TORCH_PICKLE_BYTES
+    """Largest ``data.pkl``."""
+    max_tensor_bytes: int = MAX_USER_FILE_BYTES
+    """Largest tensor storage member (``data/N``)."""
+    max_total_bytes: int = MAX_USER_FILE_BYTES
+    """Largest archive (its bytes) and largest sum of its members' sizes."""
+
+
+DEFAULT_TORCH_LIMITS = TorchArchiveLimits()
+"""The limits of :func:`safe_torch_load` unless its caller gives tighter ones."""
+
+
+def safe_torch_load(data: bytes, path: PathLike, what: str = "",
+                    limits: TorchArchiveLimits = DEFAULT_TORCH_LIMITS) -> Any:
     """The plain data of the ``torch.save`` archive ``data`` (read from ``path``), on the CPU.
 
-    Checked in this order, each failure a :class:`CheckpointError`: a zip archive (not
-    truncated, not another kind of file), with a ``data.pkl`` (written by ``torch.save``),
-    every member matching its CRC-32 (not changed or damaged since it was written), and a
-    pickle of plain data only (``weights_only=True``: a pickle naming any class or function
-    is refused, :class:`PickledObjectsError`, without building anything). ``what`` (e.g.
-    ``"policy.pth"``) prefixes the problem when the archive is a member of ``path``.
+    Checked in this order, each failure a :class:`CheckpointError`: at most
+    ``limits.max_total_bytes`` bytes; a zip archive (not truncated, not another kind of file)
+    whose directory holds only what ``torch.save`` writes, under one top folder, every member
+    stored (uncompressed) and within ``limits`` (an unknown or oversized member is refused by
+    name, nothing decompressed); a ``data.pkl``; every member matching its CRC-32 (not changed
+    or damaged since it was written); a pickle of plain data only (``weights_only=True``: a
+    pickle naming any class or function is refused, :class:`PickledObjectsError`, without
+    building anything); and no tensor claiming more elements than its storage holds.
+    ``what`` (e.g. ``"policy.pth"``) prefixes the problem when the archive is a member of
+    ``path``.
     """
     prefix = f"{what}: " if what else ""
+    if len(data) > limits.max_total_bytes:
+        raise CheckpointError(path, f"{prefix}is {len(data)} bytes; at most "
+                                    f"{limits.max_total_bytes} are read here")
+    archive: zipfile.ZipFile | None = None
     try:
-        archive = zipfile.ZipFile(io.BytesIO(data))
+        archive = safezip.parse_archive(data, TORCH_ARCHIVE_KIND)
+    except safezip.NotAZip:
+        pass
+    except safezip.ZipRefused as exc:
+        raise CheckpointError(path, f"{prefix}refused: {exc}") from None
     except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError):
+        pass
+    if archive is None:
         raise CheckpointError(path, f"{prefix}not a checkpoint written by torch.save: not a "
                                     f"zip archive ({len(data)} bytes; truncated, or another "
-                                    f"kind of file)") from None
+                                    f"kind of file)")
     if not any(n == TORCH_PICKLE or n.endswith("/" + TORCH_PICKLE) for n in archive.namelist()):
         raise CheckpointError(path, f"{prefix}a zip archive, but not one written by torch.save "
                                     f"(no {TORCH_PICKLE})")
+    try:
+        safezip.check_members(archive, torch_archive_limits(data, limits))
+    except safezip.ZipRefused as exc:
+        raise CheckpointError(path, f"{prefix}refused: {exc}") from None
     bad = _failed_member(archive, data)
     if bad is not None:
         raise CheckpointError(path, f"{prefix}damaged: the archive member {bad!r} fails its "
                                     f"CRC-32 check (changed or corrupted since it was written)")
     try:
-        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        loaded = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         names = _pickled_globals(data)
         if names:
@@ -140,22 +214,67 @@ def safe_torch_load(data: bytes, path: PathLike, what: str = "") -> Any:
     except Exception as exc:  # noqa: BLE001 - any failure of a crafted file is a refusal
         raise CheckpointError(path, f"{prefix}unreadable by torch.load "
                                     f"({type(exc).__name__}: {one_line(exc)[:200]})") from None
+    expanded = _expanded_tensor(loaded)
+    if expanded is not None:
+        raise CheckpointError(path, f"{prefix}refused: a tensor of shape {expanded} claims "
+                                    f"more elements than its stored bytes hold (an expanded "
+                                    f"view; torch.save never writes one)")
+    return loaded
+
+
+def torch_archive_limits(data: bytes, limits: TorchArchiveLimits) -> safezip.ArchiveLimits:
+    """The :class:`~snnctl.common.safezip.ArchiveLimits` of a ``torch.save`` archive: its
+    members all under the top folder of its first member (``torch.save`` writes
+    ``<top>/data.pkl`` first), each one ``torch.save`` writes, stored."""
+    top = _top_folder(data)
+
+    def member_limit(name: str) -> int | None:
+        folder, sep, rest = name.partition("/")
+        if not sep or folder != top:
+            return None
+        if rest == TORCH_PICKLE:
+            return limits.max_pickle_bytes
+        if TORCH_TENSOR_MEMBER.fullmatch(rest):
+            return limits.max_tensor_bytes
+        return TORCH_SMALL_MEMBER_BYTES if rest in TORCH_SMALL_MEMBERS else None
+
+    return safezip.ArchiveLimits(member_limit=member_limit, kind=TORCH_ARCHIVE_KIND,
+                                 max_total_bytes=limits.max_total_bytes, stored_only=True)
+
+
+def _top_folder(data: bytes) -> str:
+    """The folder of the first local header's member name ("" when there is none)."""
+    if data[:4] != _LOCAL_HEADER_MAGIC or len(data) < _LOCAL_HEADER_SIZE:
+        return ""
+    (name_len,) = struct.unpack_from("<H", data, 26)
+    name = data[_LOCAL_HEADER_SIZE:_LOCAL_HEADER_SIZE + name_len].decode("utf-8", "replace")
+    return name.partition("/")[0]
+
+
+def _expanded_tensor(obj: Any) -> tuple[int, ...] | None:
+    """The shape of the first tensor in the plain data ``obj`` (dicts, lists, tuples) that
+    has more elements than its storage's bytes hold, or None."""
+    stack = [obj]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, torch.Tensor):
+            if item.numel() * item.element_size() > item.untyped_storage().nbytes():
+                return tuple(item.shape)
+        elif isinstance(item, dict):
+            stack.extend(item.values())
+        elif isinstance(item, (list, tuple)):
+            stack.extend(item)
+    return None
 
 
 def _failed_member(archive: zipfile.ZipFile, data: bytes) -> str | None:
     """The first member of ``archive`` whose bytes fail their CRC-32, or None.
 
-    Stored members (all of ``torch.save``'s) are checked in place on ``data``; compressed ones
-    through :mod:`zipfile`, which checks the CRC as it reads.
+    Every member is stored (:func:`torch_archive_limits` refuses compressed ones), so each
+    is checked in place on ``data``, nothing decompressed.
     """
     view = memoryview(data)
     for info in archive.infolist():
-        if info.compress_type != zipfile.ZIP_STORED:
-            try:
-                archive.read(info)
-            except Exception:  # noqa: BLE001 - bad CRC, bad header, bad compressed stream
-                return info.filename
-            continue
         start = info.header_offset
         header = bytes(view[start:start + _LOCAL_HEADER_SIZE])
         if len(header) < _LOCAL_HEADER_SIZE or header[:4] != _LOCAL_HEADER_MAGIC:

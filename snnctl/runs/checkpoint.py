@@ -16,8 +16,10 @@ import numpy as np
 
 from snnctl.common import plaindata
 from snnctl.common.io import (
+    MAX_USER_FILE_BYTES,
     CheckpointError,
     PickledObjectsError,
+    TorchArchiveLimits,
     atomic_torch_save,
     read_user_file,
     safe_torch_load,
@@ -32,6 +34,18 @@ CHECKPOINT_VERSION = 3
 """Format version of ``checkpoint.pt``: 3 = plain data naming the run's plant kind. Version 2
 (plain data without it) is read as version 3 (:func:`upgrade_v2`); version 1 pickled Python
 objects and is read only by ``snnctl-migrate-checkpoint`` (:mod:`snnctl.runs.migrate`)."""
+MAX_CHECKPOINT_BYTES = MAX_USER_FILE_BYTES
+"""Largest ``checkpoint.pt`` read (2 GiB), and largest tensor section (the flat buffer of one
+dtype) in it: a checkpoint grows by about 0.2 kB per recorded step (the trajectory), so this
+is some ten million steps; a file past it is refused before it is read."""
+MAX_CHECKPOINT_JSON_BYTES = 64 << 20
+"""Largest pickle section (``data.pkl``: the JSON text of the spec, the controller's and env's
+plain state, tensors replaced by references; some 20 kB in snnctl's checkpoints), 64 MiB."""
+CHECKPOINT_LIMITS = TorchArchiveLimits(max_pickle_bytes=MAX_CHECKPOINT_JSON_BYTES,
+                                       max_tensor_bytes=MAX_CHECKPOINT_BYTES,
+                                       max_total_bytes=MAX_CHECKPOINT_BYTES)
+"""The sections' limits, checked from the archive's directory before ``torch.load`` (an
+unknown or oversized section is refused by name)."""
 UPGRADABLE_VERSIONS = (2,)
 """Earlier plain-data versions read (and upgraded in memory) as this one."""
 CHECKPOINT_KEYS = ("format", "version", *plaindata.STORED_KEYS)
@@ -153,7 +167,8 @@ def checkpoint_data(path: Path) -> Any:
     """The plain data of the ``torch.save`` file ``path`` (:func:`snnctl.common.io.safe_torch_load`);
     a format-1 snnctl checkpoint is refused with the way to convert it."""
     try:
-        return safe_torch_load(read_user_file(path), path)
+        return safe_torch_load(read_user_file(path, MAX_CHECKPOINT_BYTES), path,
+                               limits=CHECKPOINT_LIMITS)
     except PickledObjectsError as exc:
         if LEGACY_CHECKPOINT_GLOBAL not in exc.names:
             raise
