@@ -3,6 +3,8 @@ site_description: Spiking basal-ganglia controllers that learn online by R-STDP,
 repo_name: snnctl
 docs_dir: docs
 strict: true
+exclude_docs: |
+  results/data/*.md
 
 theme:
   name: material

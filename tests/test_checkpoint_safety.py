@@ -487,8 +487,8 @@ def snnctl(args, cwd: Path):
 def test_cli_refuses_a_payload_in_one_line_and_leaves_no_run_folder(option, tmp_path):
     marker = tmp_path / "pwned"
     folder = payload_checkpoint(tmp_path / "evil", marker)
-    proc = snnctl([f"{option}={folder}", "steps=300", "eval.nperseg=64", "progress=none"],
-                  tmp_path)
+    settings = ["steps=300", "eval.nperseg=64"] if option == "checkpoint" else []
+    proc = snnctl([f"{option}={folder}", *settings, "progress=none"], tmp_path)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr

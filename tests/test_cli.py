@@ -269,9 +269,10 @@ def test_sweep_2x2_writes_four_complete_folders(tmp_path, launcher):
             "plots=false", f"hydra/launcher={launcher}", "hydra.sweep.dir=sweep"]
     if launcher == "joblib":
         args.append("hydra.launcher.n_jobs=2")
-    snnctl(args, tmp_path)
+    snnctl(args + ["report.out=report"], tmp_path)
     dirs = run_dirs(tmp_path / "sweep")
     assert len(dirs) == 4
+    assert "| lqr" in (tmp_path / "sweep" / "report" / "summary.md").read_text()
     seen = set()
     for d in dirs:
         m = json.loads((d / "metrics.json").read_text())

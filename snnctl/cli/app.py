@@ -234,44 +234,71 @@ def schema_fields(schema: str) -> list[str]:
     return []
 
 
+class _Stderr:
+    """Where ``sys.stderr`` is while Hydra composes (:func:`main`): held, so that a config
+    it cannot compose ends in one line. Module state, not a closure: a launcher that runs
+    jobs in other processes (joblib, submitit) pickles the task function, and an open
+    stream cannot be pickled."""
+
+    real: Any = None
+    held: io.StringIO | None = None
+
+    @classmethod
+    def hold(cls) -> None:
+        cls.real, cls.held = sys.stderr, io.StringIO()
+        sys.stderr = cls.held
+
+    @classmethod
+    def release(cls) -> None:
+        """Pass on what was held (once a job starts, or when composing ends)."""
+        if cls.held is not None and sys.stderr is cls.held:
+            sys.stderr = cls.real
+            cls.real.write(cls.held.getvalue())
+        cls.held = None
+
+    @classmethod
+    def holding(cls) -> bool:
+        return cls.held is not None and sys.stderr is cls.held
+
+
+_results: list[tuple[bool, int]] = []
+"""(single run?, exit status) of each job this process ran."""
+
+
+@hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
+def _app(cfg: Any) -> int:
+    """Hydra's task function: one job (:func:`_job`)."""
+    _Stderr.release()
+    code = _job(cfg)
+    _results.append((HydraConfig.get().mode == RunMode.RUN, code))
+    return code
+
+
 def main() -> bool:
     """``snnctl`` in this process. Exits with the first failed job's code; returns True when
     one single (not multirun) job ran and succeeded. While Hydra composes the config its
     error output is held: a config it cannot compose ends in one line and exit status 2; once
-    a job starts, what it held is passed on."""
+    a job starts, what it held is passed on. (Jobs a launcher runs in other processes report
+    their failures in their own logs.)"""
     register_schemas()
-    exit_codes: list[int] = []
-    single: list[bool] = []
-    real, held = sys.stderr, io.StringIO()
-
-    def release() -> None:
-        if sys.stderr is held:
-            sys.stderr = real
-            real.write(held.getvalue())
-
-    @hydra.main(version_base="1.3", config_path=str(CONF_DIR), config_name="config")
-    def _app(cfg) -> int:
-        release()
-        single.append(HydraConfig.get().mode == RunMode.RUN)
-        code = _job(cfg)
-        exit_codes.append(code)
-        return code
-
-    sys.stderr = held
+    _results.clear()
+    _Stderr.hold()
     try:
         _app()
     except SystemExit as exc:
-        if sys.stderr is held and exc.code not in (0, None):   # no job started: a bad config
-            sys.stderr = real
-            print(f"snnctl: error: {hydra_error_line(held.getvalue())}", file=real)
+        if _Stderr.holding() and exc.code not in (0, None):   # no job started: a bad config
+            held = _Stderr.held.getvalue() if _Stderr.held is not None else ""
+            sys.stderr = _Stderr.real
+            _Stderr.held = None
+            print(f"snnctl: error: {hydra_error_line(held)}", file=sys.stderr)
             sys.exit(EXIT_USAGE)
         raise
     finally:
-        release()
-    bad = [c for c in exit_codes if c]
+        _Stderr.release()
+    bad = [code for _, code in _results if code]
     if bad:
         sys.exit(bad[0])
-    return single == [True] and exit_codes == [0]
+    return [single for single, _ in _results] == [True] and bad == []
 
 
 def _last_value(argv: list[str], key: str) -> str | None:
@@ -350,13 +377,14 @@ if __name__ == "__main__":
 
 class CompareOnMultirunEnd(Callback):
     """Hydra callback of snnctl's own config (``conf/config.yaml``): when a sweep ends and its
-    config has a ``report`` node (``+report.out=report``, set by ``+experiment=paper_comparison``
-    and ``+experiment=learning_curves``), write the comparison report into
+    config names a report folder (``report.out=report`` on any sweep; set by
+    ``+experiment=paper_comparison`` and ``+experiment=learning_curves``), write the
+    comparison report into
     ``<sweep dir>/<report.out>``, grouped by ``report.group_by`` too."""
 
     def on_multirun_end(self, config: Any, **kwargs: Any) -> None:
         report = config.get("report")
-        if report is None:
+        if report is None or report.get("out") is None:
             return
         sweep_dir = Path(config.hydra.sweep.dir)
         command = " ".join(["snnctl", "-m", *config.hydra.overrides.task])

@@ -128,10 +128,11 @@ def schema_of(cls: type, name: str, exclude: tuple[str, ...] = (),
 
 @dataclasses.dataclass
 class ReportSchema:
-    """The comparison report a sweep writes when it ends (``report.*``; None: none)."""
+    """The comparison report a sweep writes when it ends (``report.*``)."""
 
-    out: str = "report"
-    """Its folder inside the sweep's folder."""
+    out: str | None = None
+    """Its folder inside the sweep's folder (None: no report; ``report.out=report`` on any
+    sweep writes one)."""
     group_by: list[str] = dataclasses.field(default_factory=list)
     """Keys the runs are grouped by, besides the controller (a metrics key or an override)."""
 
@@ -154,7 +155,7 @@ def run_schema() -> type:
              ("train", train, dataclasses.field(default_factory=train)),
              ("learning_curve", curve | None, dataclasses.field(default=None)),
              ("comparison", ComparisonSchema | None, dataclasses.field(default=None)),
-             ("report", ReportSchema | None, dataclasses.field(default=None))]
+             ("report", ReportSchema, dataclasses.field(default_factory=ReportSchema))]
     nodes += [(name, Any, dataclasses.field(default=None))
               for name in ("plant", "task", "controller", "eval", "serial", "ppo")]
     return dataclasses.make_dataclass("RunSchema", nodes, bases=(base,))

@@ -22,7 +22,7 @@ from snnctl.experiments.sim2real import (
     control_summary,
     run_calibration,
 )
-from snnctl.hardware.config import SerialConfig
+from snnctl.hardware.config import RIG_PRESETS, TIMINGS, SerialConfig
 from snnctl.hardware.serial_env import SerialPlateEnv
 from snnctl.runs.session import load_trained
 
@@ -50,11 +50,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="seed of the env resets (and of the emulator's plant)")
     p.add_argument("--no-calibration", action="store_true",
                    help="transfer the weights unchanged (the comparison without calibration)")
+    p.add_argument("--rig", default=SerialConfig.rig, choices=sorted(RIG_PRESETS),
+                   help=f"the plate's calibration preset (serial.rig; default {SerialConfig.rig})")
+    p.add_argument("--timing", default=SerialConfig.timing, choices=TIMINGS,
+                   help=f"lockstep or streaming (serial.timing; default {SerialConfig.timing})")
+    p.add_argument("--baudrate", type=int, default=SerialConfig.baudrate,
+                   help=f"the port's baud rate (serial.baudrate; default {SerialConfig.baudrate})")
     args = p.parse_args(argv)
     if (args.url is None) == (args.emulate is None):
         p.error("give exactly one of --url and --emulate")
     torch.set_num_threads(1)
     try:
+        SerialConfig(url="loop://", rig=args.rig, timing=args.timing, baudrate=args.baudrate)
         controller, ck = load_trained(args.checkpoint, "bdm_snn")
     except ValueError as exc:  # CheckpointError: one line, nothing started or written
         print(f"snnctl: error: {exc}", file=sys.stderr)
@@ -71,7 +78,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise RuntimeError("the emulator's stdout is not a pipe")
             url = emu.stdout.readline().strip()
         sim_env = BallOnPlateEnv(params=plant, decision=decision)
-        with SerialPlateEnv(SerialConfig(url=url), params=plant, decision=decision) as env:
+        config = SerialConfig(url=url, rig=args.rig, timing=args.timing,
+                              baudrate=args.baudrate)
+        with SerialPlateEnv(config, params=plant, decision=decision) as env:
             summary: dict[str, Any] = {"calibrated": not args.no_calibration,
                                        "emulator_flags": args.emulate, "url": url}
             if not args.no_calibration:

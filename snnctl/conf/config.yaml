@@ -38,7 +38,7 @@ plots: true              # write plots/ at the end of the run
 
 hydra:
   callbacks:
-    report:                # writes the report of a sweep with a `report` node when it ends
+    report:                # a sweep with report.out=DIR writes its comparison report there
       _target_: snnctl.cli.app.CompareOnMultirunEnd
   run:
     dir: runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}_${mode.name}_${controller.name}_s${seed}

@@ -341,9 +341,12 @@ class BDMSNNController:
         task_differ = _differing(dataclasses.asdict(self.decision), dict(state["decision"]),
                                  type(self.decision))
         if task_differ:
+            saved = dict(state["decision"])
+            shown = ", ".join(f"task.{k}={saved.get(k)!r} (this run: "
+                              f"{getattr(self.decision, k)!r})" for k in task_differ[:4])
             raise ValueError(f"the state was made for another task: its decision problem "
-                             f"differs in {task_differ} (run it with the task it was trained "
-                             f"on, e.g. task=robust)")
+                             f"has {shown}{' ...' if len(task_differ) > 4 else ''}; run it "
+                             f"with the task it was trained on")
         plates = int(state["n_plates"])
         self.seed = int(state["seed"])
         self.n_plates = plates

@@ -144,6 +144,10 @@ class BallOnPlateEnv(gym.Env):
         obs = self.batch.observation()[0]
         return obs, float(axis_reward.sum()), bool(failed[0]), False, self._info(axis_reward)
 
+    def level(self) -> None:
+        """What the run does the moment its loop stops stepping the plate (a real plate's
+        env sends LEVEL): a simulated plate needs nothing, and its state is left as it is."""
+
     def render(self):
         if self.render_mode != "rgb_array":
             return None

@@ -194,14 +194,18 @@ class PMRecorder:
 
 
 class _TakeRates(Callback):
-    """After each step of the loop, the last decision's PM rates."""
+    """After each step of the loop on which the controller decided (its record's
+    ``decided``; a controller without one decides every step), that decision's PM rates: a
+    decision held over several steps counts once, and a step before the first decision
+    (a task that waits) has none."""
 
     def __init__(self, recorder: PMRecorder):
         self.recorder = recorder
         self.rates: list[np.ndarray] = []
 
     def on_step(self, loop: ClosedLoop, row: Mapping[str, Any]) -> None:
-        self.rates.append(self.recorder.take())
+        if row.get("decided", True):
+            self.rates.append(self.recorder.take())
 
 
 # --- running ----------------------------------------------------------------------------------

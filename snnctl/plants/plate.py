@@ -80,9 +80,6 @@ TRAJECTORY_COLUMNS = plate_columns(AXES)
 ENVS: dict[str, Callable[[RunSpec, Path | None], Any]] = {
     "sim": _sim_env, "ppo": _sim_env, "serial": _serial_env}
 """The plate's env in each run mode: simulated, or the plate behind ``spec.serial``."""
-HALTS: dict[str, Callable[[Any], None]] = {"serial": lambda env: env.unwrapped.level()}
-"""What makes the plate safe when the loop stops, by run mode (a real plate: LEVEL; a
-simulation: nothing)."""
 
 
 def _figures() -> Any:
@@ -145,9 +142,7 @@ class PlatePlant(Plant):
         return ENVS[self.spec.mode](self.spec, run_dir)
 
     def halt(self, env: Any) -> None:
-        halt = HALTS.get(self.spec.mode)
-        if halt is not None:
-            halt(env)
+        env.unwrapped.level()          # (both plate envs: a real plate's sends LEVEL)
 
     def env_action(self, action: np.ndarray) -> Any:
         return np.asarray(action, dtype=np.float32)

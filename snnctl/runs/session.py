@@ -250,8 +250,9 @@ def refuse_taken(run_dir: Path) -> None:
 def held(run_dir: Path) -> Iterator[None]:
     """Hold ``run_dir`` for the life of a run (:func:`snnctl.common.locks.folder_lock`: a
     second writer is refused), with the temporary files of a killed earlier writer removed.
-    A run that could not start leaves no folder it made."""
+    A run that could not start (a ``ValueError``) leaves no folder or lock file it made."""
     made = not run_dir.exists()
+    made_lock = not (run_dir / RUN_LOCK_FILE).exists()
     try:
         with folder_lock(run_dir):
             remove_stale_temps(run_dir)
@@ -259,6 +260,8 @@ def held(run_dir: Path) -> Iterator[None]:
     except ValueError:
         if made:
             _remove_if_only_lock(run_dir)
+        elif made_lock:                      # (nothing of a refused start stays behind)
+            (run_dir / RUN_LOCK_FILE).unlink(missing_ok=True)
         raise
 
 
@@ -380,7 +383,7 @@ def resume(path: str | Path, changes: Resumption | None = None) -> dict[str, Any
     where = checkpoint_path(path)
     run_dir = where.parent
     with held(run_dir):
-        ck = read_checkpoint(where)
+        ck = read_checkpoint(path)
         spec = resumed_spec(ck.spec, ck.step, run_dir, changes or Resumption())
         plant, kind = plant_of(spec), kind_of(spec)
         done = LoopOptions(steps=spec.steps, episodes=spec.episodes).reached(ck.step,
@@ -664,7 +667,8 @@ def _training_as_run(spec: RunSpec, run_dir: Path, plant: Plant,
         write_trajectory_csv(run_dir / TRAJECTORY_FILE, traj, plant.columns)
     meta = {"seed": spec.seed, "controller": spec.controller, "mode": spec.mode,
             "plant_kind": spec.plant_kind, "completed": True, "stop_reason": "completed",
-            "env_steps": len(rec), "training_wall_s": wall,
+            "env_steps": len(rec), "wall_s": wall, "compile_s": 0.0,
+            "train_env_steps": len(rec), "train_wall_s": wall,
             "failures": int(np.sum(traj.get("failed", []))), **extra}
     metrics = plant.metrics(traj, meta)
     with _writing(run_dir):
