@@ -102,6 +102,11 @@ def format_1_names():
             stubs.setdefault(module, types.ModuleType(module))
         if module in stubs:
             setattr(stubs[module], name, cls)
+    for module in list(stubs):  # and their parent packages (the pickler imports those too)
+        parent = module.rpartition(".")[0]
+        while parent and parent not in sys.modules and parent not in stubs:
+            stubs[parent] = types.ModuleType(parent)
+            parent = parent.rpartition(".")[0]
     sys.modules.update(stubs)
     try:
         yield

@@ -8,7 +8,8 @@ Reads: a checkpoint or model a user names is data, never code. :func:`read_user_
 :func:`safe_torch_load` read one with ``torch.load(weights_only=True)`` after checking that it
 is an intact ``torch.save`` archive, and turn every way it can be wrong (missing, empty,
 truncated, damaged, another kind of file, pickled objects) into one :class:`CheckpointError`
-whose message is one line: ``checkpoint PATH: <what is wrong>``.
+whose message is one line: ``checkpoint PATH: <what is wrong>``. :func:`torch_archive` makes
+the archive checks alone (for a reader of its own, such as the format-1 migration's).
 """
 
 from __future__ import annotations
@@ -84,20 +85,24 @@ def one_line(text: Any) -> str:
     return " ".join(str(text).split())
 
 
-def read_user_file(path: PathLike) -> bytes:
+def read_user_file(path: PathLike, limit: int | None = None) -> bytes:
     """The bytes of a file the user named; a missing, unreadable or empty one is a
-    :class:`CheckpointError`."""
+    :class:`CheckpointError`, and so is one of more than ``limit`` bytes (if given: no more
+    than ``limit + 1`` bytes are read, whatever the file claims or is)."""
     p = Path(path)
     if p.is_dir():
         raise CheckpointError(p, "is a folder, not a file")
     try:
-        data = p.read_bytes()
+        with p.open("rb") as f:
+            data = f.read() if limit is None else f.read(limit + 1)
     except FileNotFoundError:
         raise CheckpointError(p, "no such file") from None
     except OSError as exc:
         raise CheckpointError(p, f"cannot be read ({exc.strerror or exc})") from None
     if not data:
         raise CheckpointError(p, "the file is empty (0 bytes)")
+    if limit is not None and len(data) > limit:
+        raise CheckpointError(p, f"larger than the {limit} bytes this file may have")
     return data
 
 
@@ -105,20 +110,20 @@ TORCH_PICKLE = "data.pkl"
 """Name of the pickle inside a ``torch.save`` archive (under the archive's top folder)."""
 
 
-def safe_torch_load(data: bytes, path: PathLike, what: str = "") -> Any:
-    """The plain data of the ``torch.save`` archive ``data`` (read from ``path``), on the CPU.
+def torch_archive(data: bytes, path: PathLike, what: str = "") -> zipfile.ZipFile:
+    """The zip archive ``data`` (read from ``path``) once it passed the checks of a
+    ``torch.save`` file; nothing in it is unpickled.
 
     Checked in this order, each failure a :class:`CheckpointError`: a zip archive (not
-    truncated, not another kind of file), with a ``data.pkl`` (written by ``torch.save``),
-    every member matching its CRC-32 (not changed or damaged since it was written), and a
-    pickle of plain data only (``weights_only=True``: a pickle naming any class or function
-    is refused, :class:`PickledObjectsError`, without building anything). ``what`` (e.g.
-    ``"policy.pth"``) prefixes the problem when the archive is a member of ``path``.
+    truncated, not another kind of file), with a ``data.pkl`` (written by ``torch.save``), and
+    every member matching its CRC-32 (not changed or damaged since it was written). ``what``
+    (e.g. ``"policy.pth"``) prefixes the problem when the archive is a member of ``path``.
     """
     prefix = f"{what}: " if what else ""
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError):
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError,
+            NotImplementedError):  # (the last: a zip version zipfile does not read)
         raise CheckpointError(path, f"{prefix}not a checkpoint written by torch.save: not a "
                                     f"zip archive ({len(data)} bytes; truncated, or another "
                                     f"kind of file)") from None
@@ -129,6 +134,20 @@ def safe_torch_load(data: bytes, path: PathLike, what: str = "") -> Any:
     if bad is not None:
         raise CheckpointError(path, f"{prefix}damaged: the archive member {bad!r} fails its "
                                     f"CRC-32 check (changed or corrupted since it was written)")
+    return archive
+
+
+def safe_torch_load(data: bytes, path: PathLike, what: str = "") -> Any:
+    """The plain data of the ``torch.save`` archive ``data`` (read from ``path``), on the CPU.
+
+    The archive checks of :func:`torch_archive` first (each failure a
+    :class:`CheckpointError`), then a pickle of plain data only (``weights_only=True``: a
+    pickle naming any class or function is refused, :class:`PickledObjectsError`, without
+    building anything). ``what`` (e.g. ``"policy.pth"``) prefixes the problem when the
+    archive is a member of ``path``.
+    """
+    prefix = f"{what}: " if what else ""
+    torch_archive(data, path, what)
     try:
         return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:

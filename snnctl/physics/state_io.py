@@ -8,9 +8,11 @@ its ``bit_generator.state`` and the buffered draws); :func:`plate_batch_from_dat
 ``PlateBatch`` of given parameters and puts that state back, so that it continues bit for bit.
 
 Every array must have the shape and dtype a fresh ``PlateBatch`` of the same size has, and
-every generator a bit generator of :data:`BIT_GENERATORS`; anything else is a ``ValueError``
-naming the entry. Arrays are copied both ways: the data is a snapshot, and a restored batch
-shares no memory with it.
+every generator a bit generator of :data:`BIT_GENERATORS` whose state has the layout of a
+fresh one (the same entries, arrays of its dtypes and shapes, integers in range: positions
+inside the generator's buffers, which NumPy's setters do not check); anything else is a
+``ValueError`` naming the entry. Arrays are copied both ways: the data is a snapshot, and a
+restored batch shares no memory with it.
 """
 
 from __future__ import annotations
@@ -37,6 +39,11 @@ KEYS = ("batch", "state", "obs_state", *ARRAYS, "noise")
 """Keys of :func:`plate_batch_to_data`'s dict."""
 NOISE_KEYS = ("block", "generators", "meas", "kick", "index")
 """Keys of its ``"noise"`` entry (:class:`snnctl.physics.plant.NoiseStreams`)."""
+STATE_INT_BITS = 128
+"""Bits of the widest integer in a bit generator's state (PCG64's 128-bit state and
+increment); every integer of a saved state lies in ``[0, 2**STATE_INT_BITS)``."""
+UINT32_LIMIT = 2**32
+"""Bound (exclusive) of a buffered 32-bit draw (``uinteger``)."""
 
 
 def plate_batch_to_data(batch: PlateBatch) -> dict[str, Any]:
@@ -63,26 +70,29 @@ def plate_batch_from_data(data: Mapping[str, Any], params: PlantParams,
     size = data["batch"]
     if not isinstance(size, int) or isinstance(size, bool) or size < 1:
         raise ValueError(f"env state: batch={size!r} must be an integer >= 1")
-    out = PlateBatch(params, decision, size)  # the reference shapes and dtypes
-    out.state = PlantState(**_group(data["state"], out.state, "state"))
-    out.obs_state = ObserverState(**_group(data["obs_state"], out.obs_state, "obs_state"))
-    for name in ARRAYS:
-        setattr(out, name, _array(data[name], getattr(out, name), name))
     noise = data["noise"]
     _keys(noise, NOISE_KEYS, "env state noise")
     block = noise["block"]
     if not isinstance(block, int) or isinstance(block, bool) or block < 1:
         raise ValueError(f"env state noise.block={block!r} must be an integer >= 1")
     gens = noise["generators"]
-    if not isinstance(gens, list) or len(gens) != size:
+    if not isinstance(gens, list) or len(gens) != size:  # (before a batch of that size is made)
         raise ValueError(f"env state noise.generators must be a list of {size} generator "
                          f"states; got {type(gens).__name__}"
                          f"{f' of {len(gens)}' if isinstance(gens, list) else ''}")
+    out = PlateBatch(params, decision, size)  # the reference shapes and dtypes
+    out.state = PlantState(**_group(data["state"], out.state, "state"))
+    out.obs_state = ObserverState(**_group(data["obs_state"], out.obs_state, "obs_state"))
+    for name in ARRAYS:
+        setattr(out, name, _array(data[name], getattr(out, name), name))
     streams = out.noise
     streams.block = block
     streams.generators = [generator_from_data(g, f"noise.generators[{i}]")
                           for i, g in enumerate(gens)]
-    like = np.zeros((size, block, 2), dtype=streams._meas.dtype)
+    try:  # (a shape and dtype to compare with: no memory of that size is allocated)
+        like = np.broadcast_to(np.zeros((), dtype=streams._meas.dtype), (size, block, 2))
+    except ValueError:
+        raise ValueError(f"env state noise.block={block} is too large") from None
     streams._meas = _array(noise["meas"], like, "noise.meas")
     streams._kick = _array(noise["kick"], like, "noise.kick")
     index = _array(noise["index"], streams._index, "noise.index")
@@ -104,6 +114,8 @@ def generator_from_data(data: Any, where: str = "generator") -> np.random.Genera
         raise ValueError(f"env state {where}: bit_generator={name!r} is not one of "
                          f"{sorted(BIT_GENERATORS)}")
     bit_gen = BIT_GENERATORS[name]()
+    template = bit_gen.state
+    _check_state(data, template, f"env state {where}", template)
     try:
         bit_gen.state = _numpy_state(data)
     except (TypeError, ValueError, KeyError, OverflowError) as exc:
@@ -147,6 +159,51 @@ def _plain_state(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
     return value
+
+
+def _state_int_bounds(key: str, template: Mapping[str, Any]) -> tuple[int, int]:
+    """Inclusive bounds of the integer ``key`` of a state dict like ``template``.
+
+    NumPy's state setters take positions into the generator's buffers unchecked, and a
+    position outside its buffer reads memory outside it (a crash or leaked memory in the
+    draws), so positions are bounded by the sizes of the buffers the fresh generator has.
+    """
+    if key == "pos" and isinstance(template.get("key"), np.ndarray):  # MT19937
+        return 0, int(template["key"].size)
+    if key == "buffer_pos" and isinstance(template.get("buffer"), np.ndarray):  # Philox
+        return 0, int(template["buffer"].size)
+    if key == "has_uint32":
+        return 0, 1
+    if key == "uinteger":
+        return 0, UINT32_LIMIT - 1
+    return 0, 2**STATE_INT_BITS - 1
+
+
+def _check_state(value: Any, template: Any, where: str, parent: Mapping[str, Any],
+                 key: str = "") -> None:
+    """ValueError unless the saved state ``value`` has the layout of a fresh generator's
+    ``template`` (the same entries; arrays of its dtype and shape as tensors; integers within
+    :func:`_state_int_bounds`; the same bit generator name)."""
+    at = f"{where}.{key}" if key else where
+    if isinstance(template, dict):
+        if not isinstance(value, dict) or set(value) != set(template):
+            got = sorted(map(str, value)) if isinstance(value, dict) else type(value).__name__
+            raise ValueError(f"{at}: expected the entries {sorted(template)}; got {got}")
+        for k, sub in template.items():
+            _check_state(value[k], sub, at, template, k)
+    elif isinstance(template, np.ndarray):
+        ok = isinstance(value, torch.Tensor) and tuple(value.shape) == template.shape \
+            and torch.empty(0, dtype=value.dtype).numpy().dtype == template.dtype
+        if not ok:
+            raise ValueError(f"{at}: expected a {template.dtype} tensor of shape "
+                             f"{template.shape}")
+    elif isinstance(template, bool) or not isinstance(template, int):
+        if value != template or type(value) is not type(template):
+            raise ValueError(f"{at}: expected {template!r}")
+    else:
+        low, high = _state_int_bounds(key, parent)
+        if not isinstance(value, int) or isinstance(value, bool) or not low <= value <= high:
+            raise ValueError(f"{at}: expected an integer in [{low}, {high}]")
 
 
 def _numpy_state(value: Any) -> Any:
