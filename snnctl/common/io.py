@@ -8,7 +8,8 @@ Reads: a checkpoint or model a user names is data, never code. :func:`read_user_
 :func:`safe_torch_load` read one with ``torch.load(weights_only=True)`` after checking that it
 is an intact ``torch.save`` archive, and turn every way it can be wrong (missing, empty,
 truncated, damaged, another kind of file, pickled objects) into one :class:`CheckpointError`
-whose message is one line: ``checkpoint PATH: <what is wrong>``.
+whose message is one line: ``checkpoint PATH: <what is wrong>``. :func:`torch_archive` makes
+the archive checks alone (for a reader of its own, such as the format-1 migration's).
 
 Sizes are checked before anything is allocated for them: :func:`read_user_file` reads at most
 ``max_bytes`` (:data:`MAX_USER_FILE_BYTES` unless the caller says less), and
@@ -161,20 +162,18 @@ DEFAULT_TORCH_LIMITS = TorchArchiveLimits()
 """The limits of :func:`safe_torch_load` unless its caller gives tighter ones."""
 
 
-def safe_torch_load(data: bytes, path: PathLike, what: str = "",
-                    limits: TorchArchiveLimits = DEFAULT_TORCH_LIMITS) -> Any:
-    """The plain data of the ``torch.save`` archive ``data`` (read from ``path``), on the CPU.
+def torch_archive(data: bytes, path: PathLike, what: str = "",
+                  limits: TorchArchiveLimits = DEFAULT_TORCH_LIMITS) -> zipfile.ZipFile:
+    """The zip archive ``data`` (read from ``path``) once it passed the checks of a
+    ``torch.save`` file; nothing in it is decompressed or unpickled.
 
     Checked in this order, each failure a :class:`CheckpointError`: at most
     ``limits.max_total_bytes`` bytes; a zip archive (not truncated, not another kind of file)
     whose directory holds only what ``torch.save`` writes, under one top folder, every member
     stored (uncompressed) and within ``limits`` (an unknown or oversized member is refused by
-    name, nothing decompressed); a ``data.pkl``; every member matching its CRC-32 (not changed
-    or damaged since it was written); a pickle of plain data only (``weights_only=True``: a
-    pickle naming any class or function is refused, :class:`PickledObjectsError`, without
-    building anything); and no tensor claiming more elements than its storage holds.
-    ``what`` (e.g. ``"policy.pth"``) prefixes the problem when the archive is a member of
-    ``path``.
+    name); a ``data.pkl``; every member matching its CRC-32 (not changed or damaged since it
+    was written). ``what`` (e.g. ``"policy.pth"``) prefixes the problem when the archive is a
+    member of ``path``.
     """
     prefix = f"{what}: " if what else ""
     if len(data) > limits.max_total_bytes:
@@ -187,7 +186,8 @@ def safe_torch_load(data: bytes, path: PathLike, what: str = "",
         pass
     except safezip.ZipRefused as exc:
         raise CheckpointError(path, f"{prefix}refused: {exc}") from None
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError):
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError,
+            NotImplementedError):  # (the last: a zip version zipfile does not read)
         pass
     if archive is None:
         raise CheckpointError(path, f"{prefix}not a checkpoint written by torch.save: not a "
@@ -204,6 +204,21 @@ def safe_torch_load(data: bytes, path: PathLike, what: str = "",
     if bad is not None:
         raise CheckpointError(path, f"{prefix}damaged: the archive member {bad!r} fails its "
                                     f"CRC-32 check (changed or corrupted since it was written)")
+    return archive
+
+
+def safe_torch_load(data: bytes, path: PathLike, what: str = "",
+                    limits: TorchArchiveLimits = DEFAULT_TORCH_LIMITS) -> Any:
+    """The plain data of the ``torch.save`` archive ``data`` (read from ``path``), on the CPU.
+
+    The archive checks of :func:`torch_archive` first, then, each failure a
+    :class:`CheckpointError`: a pickle of plain data only (``weights_only=True``: a pickle
+    naming any class or function is refused, :class:`PickledObjectsError`, without building
+    anything); and no tensor claiming more elements than its storage holds. ``what`` (e.g.
+    ``"policy.pth"``) prefixes the problem when the archive is a member of ``path``.
+    """
+    prefix = f"{what}: " if what else ""
+    torch_archive(data, path, what, limits)
     try:
         loaded = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
