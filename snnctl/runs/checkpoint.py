@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from snnctl.common import plaindata
 from snnctl.common.io import (
@@ -262,4 +263,47 @@ def upgrade_v2(body: Any) -> Any:
         spec["plant_kind"] = "beam"
     else:
         spec["plant_kind"] = "plate"
+    trajectory = body.get("trajectory")
+    if isinstance(trajectory, dict) and isinstance(task, dict):
+        upgrade_v2_trajectory(trajectory, spec.get("controller"), task.get("hold_steps", 1))
     return body
+
+
+V2_AXES = ("_x", "_y", "")
+"""Column suffixes of a format-2 trajectory's per-axis columns (and CartPole's, none)."""
+
+
+def upgrade_v2_trajectory(trajectory: dict[str, Any], controller: Any, hold_steps: Any) -> None:
+    """A format-2 trajectory's columns (in place) as format 3 records them, so that a run
+    interrupted under the earlier version resumes:
+
+    * ``env_reward<axis>`` is format 2's ``reward<axis>`` (the env's reward of the step), and
+      ``reward<axis>`` (the reward the controller's rule received) is NaN: not recorded;
+    * ``obs_<axis>_m`` and ``obs_v<axis>_m_s`` (the observation the step acted on) are the
+      previous row's measured position and velocity within an episode, NaN at an episode's
+      first step (the reset's observation was not recorded);
+    * a BDM-SNN's ``decided`` is every ``hold_steps``-th step of an episode, from its first.
+    """
+    def column(name: str) -> np.ndarray:
+        return np.asarray(torch.as_tensor(trajectory[name]).cpu().numpy())
+
+    if "step" not in trajectory or "env_reward" in trajectory or any(
+            f"env_reward{a}" in trajectory for a in V2_AXES):
+        return
+    rows = column("step").shape[0]
+    episode = column("episode") if "episode" in trajectory else np.zeros(rows, np.int64)
+    first = np.ones(rows, dtype=bool)
+    first[1:] = episode[1:] != episode[:-1]
+    for a in V2_AXES:
+        if f"reward{a}" in trajectory:
+            trajectory[f"env_reward{a}"] = trajectory[f"reward{a}"]
+            trajectory[f"reward{a}"] = torch.full((rows,), float("nan"), dtype=torch.float64)
+    for ax in ("x", "y"):
+        for new, old in ((f"obs_{ax}_m", f"{ax}_m"), (f"obs_v{ax}_m_s", f"v{ax}_m_s")):
+            if old in trajectory and new not in trajectory:
+                prev = np.concatenate([[np.nan], column(old)[:-1].astype(np.float64)])
+                trajectory[new] = torch.from_numpy(np.where(first, np.nan, prev))
+    if controller == "bdm_snn" and "decided" not in trajectory:
+        hold = int(hold_steps) if isinstance(hold_steps, int) and hold_steps >= 1 else 1
+        start = np.maximum.accumulate(np.where(first, np.arange(rows), 0))
+        trajectory["decided"] = torch.from_numpy((np.arange(rows) - start) % hold == 0)
