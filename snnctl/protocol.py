@@ -366,8 +366,11 @@ class LinkStats:
     """Valid POS lines whose ack was not the awaited seq (late replies); not discards."""
     resends: int = 0
     """CMD (and HELLO) lines sent again with the same seq."""
+    max_consecutive_resends: int = 0
+    """The most resends one request needed (its sends in a row without a valid answer, less
+    the first)."""
     timeouts: int = 0
-    """Waits that ran for the whole read timeout without an answer."""
+    """Waits that ran for the whole resend timeout (RTO) without an answer."""
     gaps: dict[str, int] = field(default_factory=lambda: {r: 0 for r in GAP_REASONS})
     predicted_steps: int = 0
     """Streaming steps whose observation is the observer's prediction (no sample came)."""
@@ -376,6 +379,17 @@ class LinkStats:
     from a CMD's first send to its POS; streaming: between two accepted samples)."""
     errors_from_plate: int = 0
     levels_sent: int = 0
+    """LEVEL lines written (a LEVEL right after a LEVEL is not repeated, nor counted)."""
+    srtt_s: float | None = None
+    """Smoothed round trip (RFC 6298's SRTT) of the answers that were not resent; None before
+    the first."""
+    rttvar_s: float | None = None
+    """Round-trip variation (RFC 6298's RTTVAR); None before the first round trip."""
+    rto_s: float | None = None
+    """The resend timeout in force (before a request's backoff)."""
+    rto_peak_s: float = 0.0
+    """The largest RTO computed from the measured round trips so far (before backoff; 0
+    before the first; the RTO before any round trip, ``read_timeout_s``, is not counted)."""
     rtt_s: list[float] = field(default_factory=list)
 
     def discard(self, reason: Reject) -> None:
@@ -391,6 +405,15 @@ class LinkStats:
     def waited(self, seconds: float) -> None:
         """Record a time without a valid answer (keeps the longest)."""
         self.longest_gap_s = max(self.longest_gap_s, float(seconds))
+
+    def request_done(self, resends: int) -> None:
+        """A request got its answer after ``resends`` resends (keeps the most)."""
+        self.max_consecutive_resends = max(self.max_consecutive_resends, int(resends))
+
+    def set_rto(self, srtt_s: float | None, rttvar_s: float | None, rto_s: float) -> None:
+        """Record the resend timer's state after a round-trip sample (s)."""
+        self.srtt_s, self.rttvar_s, self.rto_s = srtt_s, rttvar_s, float(rto_s)
+        self.rto_peak_s = max(self.rto_peak_s, self.rto_s)
 
     def add_rtt(self, seconds: float) -> None:
         """Record one CMD -> POS round-trip time."""
@@ -408,7 +431,8 @@ class LinkStats:
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready summary; round-trip percentiles and the longest gap in milliseconds
-        (percentiles None before any)."""
+        (percentiles None before any), the resend timer's state and the longest gap also in
+        seconds."""
         rtt = np.asarray(self.rtt_s[-RTT_WINDOW:], dtype=np.float64) * 1e3
         pct = (lambda q: float(np.percentile(rtt, q))) if rtt.size else (lambda q: None)
         return {
@@ -418,13 +442,19 @@ class LinkStats:
             "discards_total": self.discards_total,
             "stale": self.stale,
             "resends": self.resends,
+            "max_consecutive_resends": self.max_consecutive_resends,
             "timeouts": self.timeouts,
             "gaps": dict(self.gaps),
             "gaps_total": self.gaps_total,
             "predicted_steps": self.predicted_steps,
             "longest_gap_ms": self.longest_gap_s * 1e3,
+            "longest_gap_s": self.longest_gap_s,
             "errors_from_plate": self.errors_from_plate,
             "levels_sent": self.levels_sent,
+            "srtt_s": self.srtt_s,
+            "rttvar_s": self.rttvar_s,
+            "rto_s": self.rto_s,
+            "rto_peak_s": self.rto_peak_s,
             "rtt_count": int(rtt.size),
             "rtt_p50_ms": pct(50),
             "rtt_p99_ms": pct(99),

@@ -154,8 +154,23 @@ def test_link_stats_gaps_by_reason_and_the_longest_gap():
     assert d["gaps"] == {**{r: 0 for r in pr.GAP_REASONS}, "silent": 1, "stale": 1,
                          "bad_checksum": 1}
     assert d["gaps_total"] == 3 and d["longest_gap_ms"] == pytest.approx(450.0)
+    assert d["longest_gap_s"] == pytest.approx(0.45)
     with pytest.raises(ValueError, match="gap reason 'late' is unknown"):
         stats.gap("late")
+
+
+def test_link_stats_keep_the_resend_timer_and_the_most_resends_of_one_request():
+    stats = pr.LinkStats()
+    d = stats.as_dict()
+    assert (d["srtt_s"], d["rttvar_s"], d["rto_s"], d["rto_peak_s"]) == (None, None, None, 0.0)
+    for resends in (3, 7, 0):
+        stats.request_done(resends)
+    stats.set_rto(0.002, 0.001, 0.012)
+    stats.set_rto(0.001, 0.0005, 0.005)
+    d = stats.as_dict()
+    assert d["max_consecutive_resends"] == 7
+    assert (d["srtt_s"], d["rttvar_s"], d["rto_s"], d["rto_peak_s"]) == (0.001, 0.0005, 0.005,
+                                                                        0.012)
 
 
 @settings(max_examples=100, deadline=None)

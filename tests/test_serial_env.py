@@ -38,6 +38,53 @@ def in_process(plant=PLANT, config=None, **emu_kw):
     return env, emu, port, events
 
 
+class FakeClock:
+    """A monotonic clock (s) that moves only when the code under test sleeps (or the test
+    does): a run over it is deterministic and takes no wall time."""
+
+    def __init__(self, start_s=100.0):
+        self.now_s = start_s
+
+    def __call__(self):
+        return self.now_s
+
+    def sleep(self, seconds):
+        self.now_s += max(float(seconds), 0.0)
+
+
+TRANSIT_S = 0.001
+"""The round trip of :class:`TransitPort`: a pseudo-terminal's, about 1 ms."""
+
+
+class TransitPort(InProcessPort):
+    """The in-process port on a fake clock whose every write takes ``transit_s`` before the
+    plate has it (its answer is then there at once): a round trip of ``transit_s``."""
+
+    def __init__(self, emulator, clock, transit_s=TRANSIT_S):
+        super().__init__(emulator, clock=clock, sleep=clock.sleep)
+        self.transit_s = transit_s
+        self.sent = []
+        """(clock s, line) of every write."""
+
+    def write(self, data):
+        self.sent.append((self._clock(), bytes(data)))
+        self._sleep(self.transit_s)
+        return super().write(data)
+
+
+def fake_time(plant=PLANT, config=None, transit_s=TRANSIT_S, **emu_kw):
+    """(env, emulator, port, events, clock): the serial env and the emulator in process on a
+    fake clock (deterministic, no wall time)."""
+    config = SerialConfig() if config is None else config
+    clock = FakeClock()
+    events = []
+    emu = PlateEmulator(plant, EmulatorConfig(**emu_kw), events.append)
+    port = TransitPort(emu, clock, transit_s)
+    env = SerialPlateEnv(config, params=PLANT, decision=DEC, port=port, clock=clock,
+                         sleep=clock.sleep)
+    return env, emu, port, events, clock
+
+
 def run(env, ctl, steps):
     obs, info = env.reset(seed=0)
     infos = [info]
@@ -157,9 +204,10 @@ def test_plate_error_goes_safe_and_raises(tmp_path):
 
 def test_echoing_line_resends_until_the_link_timeout_without_a_storm(tmp_path):
     """Over loop:// nobody answers: the host reads its own CMD back (unknown type), a
-    discarded line. Each one could trigger an at-once resend; at most one per read timeout
-    does, so the echo cannot start a resend storm. After link_timeout_s: LEVEL, the record
-    saved, and an error naming the port, the seq, how long and how many resends."""
+    discarded line. Each one could trigger an at-once resend; at most one per wait does, so
+    the echo cannot start a resend storm (no round trip is ever measured: the waits start
+    at read_timeout_s and back off). After link_timeout_s: LEVEL, the record saved, and an
+    error naming the port, the seq, how long and how many resends."""
     record = tmp_path / "record.json"
     config = SerialConfig(url="loop://", handshake=False, read_timeout_s=0.02,
                           link_timeout_s=0.1, record_path=str(record))
@@ -175,8 +223,9 @@ def test_echoing_line_resends_until_the_link_timeout_without_a_storm(tmp_path):
     stats = env.link_stats()
     resends = int(re.search(r"resent (\d+) times", str(err.value)).group(1))
     assert stats["resends"] == resends
-    # At most two sends per read timeout (one timed, one early), at least the timed ones.
-    assert 0.1 / 0.02 - 2 <= resends + 1 <= 2 * 0.1 / 0.02
+    # The timed sends after 0, 0.02, 0.06 s (waits 20, 40, 80 ms), at most one early resend
+    # besides each: 3 to 6 sends.
+    assert 3 <= resends + 1 <= 6
     assert stats["discards"]["unknown_type"] == resends + 1  # every CMD line echoed back
     assert stats["gaps"]["unknown_type"] == resends + 1 == stats["gaps_total"]
     assert stats["levels_sent"] == 1
@@ -185,29 +234,35 @@ def test_echoing_line_resends_until_the_link_timeout_without_a_storm(tmp_path):
     env.close()
 
 
-def test_silent_plate_resends_every_read_timeout_until_the_link_timeout(tmp_path):
-    """Protocol revision 1.1: no answer -> the same CMD again after every read timeout; the
-    error comes after link_timeout_s, not after one resend, and says what was missing."""
+def test_silent_plate_resends_paced_by_the_rto_until_the_link_timeout(tmp_path):
+    """No answer -> the same CMD again, paced by the measured round trip: on a 1 ms round
+    trip the RTO is its floor (5 ms), backed off x2 per timeout up to x4: sends after 0, 5,
+    15, 35, 55, ... 495 ms. The error comes after link_timeout_s, not after one resend, and
+    says what was missing. (A fake clock: exact and no wall time.)"""
     record = tmp_path / "record.json"
-    config = SerialConfig(read_timeout_s=0.02, link_timeout_s=0.1, record_path=str(record))
-    env, emu, port, events = in_process(config=config, stall_after=6, stall_s=60.0)
+    config = SerialConfig(record_path=str(record))
+    env, emu, port, events, clock = fake_time(config=config, stall_after=6, stall_s=60.0)
     env.reset(seed=0)
     for _ in range(5):
         env.step(np.zeros(2))
-    t0 = time.monotonic()
-    with pytest.raises(SerialLinkError, match=r"no valid POS with ack=6 .* for 0\.1\d\d s "
-                                              r"\(link_timeout_s=0\.1\); CMD resent \d+ "
-                                              r"times \(read_timeout_s=0\.02\); meanwhile 0 "
-                                              r"lines discarded, 0 stale POS; LEVEL sent"):
+    t0 = clock()
+    with pytest.raises(SerialLinkError, match=r"no valid POS with ack=6 .* for 0\.500 s "
+                                              r"\(link_timeout_s=0\.5\); CMD resent 26 "
+                                              r"times \(resend timeout 5\.0 ms, backed off "
+                                              r"x2 up to x4 and 0\.1 s\); meanwhile 0 lines "
+                                              r"discarded, 0 stale POS; LEVEL sent"):
         env.step(np.zeros(2))
-    assert 0.1 <= time.monotonic() - t0 < 0.1 + 0.1
+    assert clock() - t0 == pytest.approx(config.link_timeout_s + TRANSIT_S)  # (+ the LEVEL)
     cmds = [e for e in events if e["ev"] == "cmd"]
     sent6 = [c for c in cmds if c["seq"] == 6]
     stats = env.link_stats()
-    # Sends at 0, 0.02, ..., 0.08 s (fewer when the machine is slow), all the same CMD.
-    assert 3 <= len(sent6) <= 5 and len(sent6) == stats["resends"] + 1
+    assert len(sent6) == 27 == stats["resends"] + 1 == stats["max_consecutive_resends"] + 1
     assert len({(c["tx_urad"], c["ty_urad"]) for c in sent6}) == 1
-    assert stats["gaps"]["silent"] == len(sent6) and stats["longest_gap_ms"] >= 100
+    sends_s = [t for t, line in port.sent if line.startswith(b"$CMD,6,")]
+    np.testing.assert_allclose(np.diff(sends_s) * 1e3, [5, 10] + [20] * 24, atol=1e-6)
+    assert stats["gaps"]["silent"] == len(sent6) and stats["longest_gap_s"] >= 0.5
+    assert stats["rto_s"] == config.rto_min_s and stats["srtt_s"] == pytest.approx(TRANSIT_S)
+    assert stats["stop_reason"] == "link_timeout" and stats["levels_sent"] == 1
     assert events[-1]["ev"] == "level"
     saved = json.loads(record.read_text())
     assert saved["steps"]["seq"] == list(range(6))  # every step up to the last valid POS
@@ -250,7 +305,7 @@ def test_handshake_failure_names_the_port():
 
 
 def test_serial_config_link_timeouts_are_checked():
-    with pytest.raises(ValueError, match=r"link_timeout_s=0\.05 must be >= read_timeout_s=0\.1"):
+    with pytest.raises(ValueError, match=r"link_timeout_s=0\.05 must be >= rto_max_s=0\.1"):
         SerialConfig(link_timeout_s=0.05)
     with pytest.raises(ValueError, match="gap_wait_periods=0.5 must be >= 1"):
         SerialConfig(gap_wait_periods=0.5)
@@ -258,6 +313,55 @@ def test_serial_config_link_timeouts_are_checked():
         SerialConfig(link_timeout_s=float("nan"))
     with pytest.raises(ValueError, match="resend_on_discard"):
         SerialConfig(resend_on_discard="yes")
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(rto_min_s=0.2), r"rto_min_s=0\.2 must be <= rto_max_s=0\.1"),
+    (dict(rto_min_s=0.0), r"rto_min_s=0\.0 must be a finite number > 0"),
+    (dict(rto_max_s=float("inf")), r"rto_max_s=inf must be a finite number > 0"),
+    (dict(read_timeout_s=0.002), r"read_timeout_s=0\.002 must lie within rto_min_s=0\.005 "
+                                 r"\.\. rto_max_s=0\.1"),
+    (dict(read_timeout_s=0.2), r"read_timeout_s=0\.2 must lie within"),
+    (dict(rto_max_s=0.6), r"link_timeout_s=0\.5 must be >= rto_max_s=0\.6"),
+    (dict(rtt_alpha=1.5), r"rtt_alpha=1\.5 must be in \(0, 1\]"),
+    (dict(rtt_beta=-0.25), r"rtt_beta=-0\.25 must be a finite number > 0"),
+    (dict(rto_k="4"), r"rto_k='4' must be a finite number > 0"),
+    (dict(rto_backoff=0.5), r"rto_backoff=0\.5 must be >= 1"),
+    (dict(rto_backoff_cap=0.9), r"rto_backoff_cap=0\.9 must be >= 1"),
+])
+def test_serial_config_resend_pacing_is_checked(changes, message):
+    with pytest.raises(ValueError, match=message):
+        SerialConfig(**changes)
+
+
+def test_resend_timer_follows_rfc_6298():
+    """SRTT, RTTVAR and RTO as RFC 6298 computes them (alpha 1/8, beta 1/4, K 4), clamped to
+    rto_min_s .. rto_max_s; the RTO before any sample is read_timeout_s; the backoff doubles
+    a request's wait per timeout, at most x4 and at most rto_max_s."""
+    from snnctl.hardware.link import ResendTimer
+
+    timer = ResendTimer(SerialConfig())
+    assert timer.srtt_s is None and timer.rto_s == 0.1
+    assert [timer.wait_s(k) for k in range(3)] == [0.1, 0.1, 0.1]  # already the ceiling
+    timer.sample(0.002)
+    assert (timer.srtt_s, timer.rttvar_s) == (0.002, 0.001)
+    assert timer.rto_s == pytest.approx(0.006)                 # 0.002 + 4 x 0.001
+    timer.sample(0.004)
+    assert timer.rttvar_s == pytest.approx(0.75 * 0.001 + 0.25 * 0.002)
+    assert timer.srtt_s == pytest.approx(0.875 * 0.002 + 0.125 * 0.004)
+    assert timer.rto_s == pytest.approx(0.00225 + 4 * 0.00125)
+    np.testing.assert_allclose([timer.wait_s(k) for k in range(5)],
+                               np.array([1, 2, 4, 4, 4]) * 0.00725)
+    assert timer.wait_s(10 ** 6) == pytest.approx(4 * 0.00725)  # no overflow
+    for _ in range(100):
+        timer.sample(0.0005)
+    assert timer.rto_s == 0.005                                 # the floor
+    timer.sample(2.0)
+    assert timer.rto_s == 0.1                                   # the ceiling
+    slow = ResendTimer(SerialConfig(rto_max_s=0.5, link_timeout_s=1.0, rto_backoff_cap=100))
+    slow.sample(0.01)
+    assert [slow.wait_s(k) for k in range(6)] == pytest.approx(
+        [0.03, 0.06, 0.12, 0.24, 0.48, 0.5])
 
 
 # --- over a real pseudo-terminal, emulator as a subprocess ----------------------------------
@@ -384,8 +488,8 @@ def test_pty_10000_lockstep_steps_on_a_noisy_line_count_every_fault(tmp_path):
     """A noisy line: 5 % of POS lines corrupted, 2 % lost, independently (runs of faults
     happen). 10,000 lock-step steps finish; every fault is counted by reason; the resends
     never advanced the plate (one POS frame per seq, in order); no tilt outside the limits.
-    (A shorter read timeout than the default keeps the test quick; the link timeout is the
-    default.)"""
+    (A shorter first resend timeout than the default keeps the handshake quick; the rest is
+    the default.)"""
     config_limit = 0.012  # below the decoder's far tilt (0.015): clipping must bite
     steps = 10_000
     flags = ("--seed", "5", "--corrupt-rate", "0.05", "--drop-rate", "0.02", "--walls")
@@ -402,7 +506,8 @@ def test_pty_10000_lockstep_steps_on_a_noisy_line_count_every_fault(tmp_path):
         assert sum(corrupt.values()) > 400 and drops > 150  # the rates did inject
         assert_every_fault_counted(env, emu)
         assert [e["ack"] for e in emu.events("pos")] == [k % 65536 for k in range(steps + 1)]
-        assert stats["longest_gap_ms"] >= 2 * 10  # some faults came in a row
+        # Some faults came in a row: at least two waits of at least the RTO's floor.
+        assert stats["longest_gap_ms"] >= 2 * config.rto_min_s * 1e3
         assert not any(i["predicted"] for i in infos)  # lock-step never predicts
         cmds = emu.events("cmd")
         wire = np.array([[c["tx_urad"], c["ty_urad"]] for c in cmds])
@@ -411,13 +516,13 @@ def test_pty_10000_lockstep_steps_on_a_noisy_line_count_every_fault(tmp_path):
 
 def test_pty_bursts_of_4_faults_are_survived(tmp_path):
     """Bursts of 4 consecutive lost or corrupted lines (never more): each costs 4 resends of
-    the same CMD; the fifth answer arrives within the link timeout and the run goes on."""
-    read_s, link_s = 0.06, 0.3   # five sends within the link timeout, as 0.1 / 0.5 s
+    the same CMD, paced by the measured round trip; the fifth answer arrives within the link
+    timeout and the run goes on."""
     flags = ("--seed", "2", "--corrupt-rate", "0.015", "--drop-rate", "0.015",
              "--burst-len", "4", "--fault-max-consecutive", "4")
     with Emulator(tmp_path, *flags) as emu:
         ctl = RegionPolicyController(PLANT, DEC)
-        config = SerialConfig(url=emu.path, read_timeout_s=read_s, link_timeout_s=link_s)
+        config = SerialConfig(url=emu.path)
         with SerialPlateEnv(config, params=PLANT, decision=DEC) as env:
             infos, failed = run(env, ctl, 500)
             stats = env.link_stats()
@@ -430,8 +535,37 @@ def test_pty_bursts_of_4_faults_are_survived(tmp_path):
         assert "drop" in kinds and len(kinds) >= 2  # bursts of losses and of corruptions
         assert_every_fault_counted(env, emu)
         assert stats["resends"] >= 4 * (len(bursts) - 1)  # (the last may follow the run)
-        assert stats["longest_gap_ms"] >= 4 * read_s * 1e3  # a burst of losses: 4 timeouts
+        assert stats["max_consecutive_resends"] >= 4
+        # A burst of losses: 4 waits of at least the RTO's floor each.
+        assert stats["longest_gap_s"] >= 4 * config.rto_min_s
         assert [e["ack"] for e in emu.events("pos")] == list(range(501))
+
+
+def test_pty_two_bursts_back_to_back_are_survived(tmp_path):
+    """The review's case: two bursts of 4 come back to back (a burst of losses, then one of
+    corrupted lines), so 8 answers in a row are missing. With resends every 0.1 s that took
+    0.8 s > link_timeout_s; paced by the round trip (RTO 5 ms on a pty, backed off to 20 ms)
+    they take about 0.1 s, and the run goes on with every resend counted."""
+    first = 150  # an outgoing line of the steady run (line 0 answers HELLO)
+    flags = ("--seed", "1", "--fault-at", f"{first}:4:drop",
+             "--fault-at", f"{first + 4}:4:bad_checksum")
+    with Emulator(tmp_path, *flags) as emu:
+        ctl = RegionPolicyController(PLANT, DEC)
+        config = SerialConfig(url=emu.path)
+        with SerialPlateEnv(config, params=PLANT, decision=DEC) as env:
+            infos, failed = run(env, ctl, 300)
+            stats = env.link_stats()
+        assert not failed and len(infos) == 301
+        assert emu.wait_for("level")
+        assert fault_runs(emu.events()) == [["drop"] * 4 + ["bad_checksum"] * 4]
+        assert_every_fault_counted(env, emu)
+        assert stats["discards"]["bad_checksum"] == 4 and stats["discards_total"] == 4
+        # All 8 lines answered one CMD's sends (7 of them, should a late answer to the CMD
+        # before have been resent on a loaded machine and its copy been the first line lost).
+        assert stats["resends"] >= 8 and stats["max_consecutive_resends"] >= 7
+        assert stats["longest_gap_s"] < config.link_timeout_s
+        assert stats["rto_s"] is not None and config.rto_min_s <= stats["rto_s"] <= 0.1
+        assert [e["ack"] for e in emu.events("pos")] == list(range(301))
 
 
 def test_pty_emulator_killed_mid_run_saves_and_names_the_port(tmp_path):
@@ -464,19 +598,25 @@ def test_pty_stalled_link_levels_and_reports_what_was_missing(tmp_path):
             for _ in range(50):
                 env.step(np.zeros(2))
         assert emu.wait_for("level")
+        stats = env.link_stats()
+        assert stats["stop_reason"] == "link_timeout" and stats["levels_sent"] == 1
         env.close()
+        assert env.link_stats()["stop_reason"] == "link_timeout"  # close() keeps the reason
 
 
 def test_pty_stall_shorter_than_the_link_timeout_is_ridden_out(tmp_path):
-    """0.3 s of silence (< link_timeout_s = 0.5 s): the CMD is resent every read timeout
+    """0.3 s of silence (< link_timeout_s = 0.5 s): the CMD is resent, paced by the RTO,
     until the plate answers again; the run goes on, the plate has not skipped a step."""
     with Emulator(tmp_path, "--stall-after", "30", "--stall-s", "0.3") as emu:
         ctl = RegionPolicyController(PLANT, DEC)
-        with SerialPlateEnv(SerialConfig(url=emu.path), params=PLANT, decision=DEC) as env:
+        config = SerialConfig(url=emu.path)
+        with SerialPlateEnv(config, params=PLANT, decision=DEC) as env:
             infos, failed = run(env, ctl, 60)
             stats = env.link_stats()
         assert not failed and len(infos) == 61
-        assert 2 <= stats["resends"] <= 4 and stats["gaps"]["silent"] == stats["resends"]
+        # Resent after 5, 10, 20, 20, ... ms (fewer on a loaded machine) until it answers.
+        assert 4 <= stats["max_consecutive_resends"] <= 0.3 / config.rto_min_s
+        assert stats["gaps"]["silent"] == stats["resends"]
         assert 300 <= stats["longest_gap_ms"] < 500
         assert emu.wait_for("level")
         assert [e["ack"] for e in emu.events("pos")] == list(range(61))
@@ -543,7 +683,8 @@ def test_pty_streaming_against_the_real_time_emulator(tmp_path):
         with SerialPlateEnv(config, params=PLANT, decision=DEC) as env:
             infos, failed = run(env, ctl, 60)
             stats = env.link_stats()
-        assert not failed and stats["resends"] == 0
+        # Steps never resend in streaming (only a reset may, waiting for a real sample).
+        assert not failed and stats["resends"] == env.record_dict()["steps"]["resends"][0]
         assert [i["seq"] for i in infos] == list(range(61))
         # The plate streamed at its own rate: each step waited for the next sample (at least
         # one period), and a host that keeps up does not fall far behind.
@@ -674,12 +815,15 @@ def test_pty_sim_trained_snn_brings_the_emulated_ball_into_the_target(tmp_path):
                     break
             stats = env.link_stats()
         assert emu.wait_for("level")
+        # A clean line: nothing discarded, and the plate stepped once per step (a resend, an
+        # answer later than the RTO on a loaded machine, is answered without a step).
+        assert [e["ack"] for e in emu.events("pos")] == list(range(steps + 1))
         cmds = emu.events("cmd")
         assert len(cmds) >= steps
         assert max(max(abs(c["tx_urad"]), abs(c["ty_urad"])) for c in cmds) <= limit * 1e6
     assert np.max(start_m) >= 0.05 - 0.005, f"the emulated ball started near the target: {start_m}"
     assert entered, f"the ball never entered the target region in {steps} steps"
-    assert stats["discards_total"] == 0 and stats["resends"] == 0
+    assert stats["discards_total"] == 0 and stats["gaps"]["silent"] == stats["resends"]
     after = ctl.weights()
     assert not np.array_equal(after["StrD1"], before["StrD1"]), "R-STDP went on over the wire"
 
@@ -744,11 +888,10 @@ def test_noisy_line_gives_the_clean_lines_trajectory_bit_for_bit():
     in bursts of 3, host and plate count the same steps, so the run is the clean line's
     exactly (the faults draw from their own random stream)."""
     ctl = RegionPolicyController(PLANT, DEC)
-    config = SerialConfig(read_timeout_s=0.002, link_timeout_s=0.5)
     runs = {}
     for name, faults in (("clean", {}), ("noisy", dict(corrupt_rate=0.05, drop_rate=0.02,
                                                        burst_len=3))):
-        env, emu, port, events = in_process(config=config, seed=4, **faults)
+        env, emu, port, events, clock = fake_time(seed=4, **faults)
         infos, failed = run(env, ctl, 400)
         assert not failed
         runs[name] = (infos, env.link_stats(), emu)
@@ -864,7 +1007,10 @@ def test_pty_streaming_gaps_are_predicted_counted_and_marked(tmp_path):
 
 def test_pty_streaming_silent_plate_is_a_dead_link_after_the_link_timeout(tmp_path):
     """Streaming: gaps are predicted through until link_timeout_s without a sample; then
-    LEVEL and the error, within link_timeout_s + 0.1 s of the last sample."""
+    LEVEL and the error, at the link timeout (within 0.1 s) after the last sample."""
+    # The plate streams from its start and stalls after 40 samples (0.8 s): the host's
+    # first-call costs are paid before it starts.
+    SerialPlateEnv(SerialConfig(), params=PLANT, decision=DEC).warm_up()
     with Emulator(tmp_path, "--mode", "realtime", "--stall-after", "40",
                   "--stall-s", "30") as emu:
         config = SerialConfig(url=emu.path, timing="streaming")
@@ -880,7 +1026,257 @@ def test_pty_streaming_silent_plate_is_a_dead_link_after_the_link_timeout(tmp_pa
         failed_at = time.monotonic()
         assert emu.wait_for("level")
         stats = env.link_stats()
-        assert config.link_timeout_s <= failed_at - last_sample <= config.link_timeout_s + 0.1
+        # The link's clock starts when the last sample is accepted, inside its step (before
+        # this test's stamp after the step), and the wait ends at the link timeout.
+        assert stats["longest_gap_s"] >= config.link_timeout_s
+        assert config.link_timeout_s - 0.05 <= failed_at - last_sample \
+            <= config.link_timeout_s + 0.1
         periods = config.link_timeout_s / PLANT.control_period_s / config.gap_wait_periods
         assert 0.5 * periods <= stats["predicted_steps"] <= periods + 1
         env.close()
+
+
+# --- resend pacing: the RTO from the measured round trip ----------------------------------
+CHAIN_SEQ = 100
+"""The CMD whose answers the chained bursts take (fake-clock tests; the reset's is seq 0)."""
+CHAIN_FIRST_LINE = 1 + CHAIN_SEQ
+"""Its answer's outgoing line: line 0 answers HELLO, then one line a CMD."""
+MOST_LOST = 26
+"""Answers in a row that the link timeout holds with the default pacing on a 1 ms round trip:
+the resends follow their sends after 5, 10, 20, 20, ... ms, and 5 + 10 + 24 x 20 = 495 ms <
+500 ms, while a 27th loss would need 515 ms."""
+
+
+def chained_bursts(lost, burst=4, kinds=("drop",)):
+    """A fault schedule of bursts of ``burst`` lines back to back (kinds in turn) from the
+    answer to CMD :data:`CHAIN_SEQ` on, ``lost`` lines in all."""
+    return tuple((CHAIN_FIRST_LINE + k, min(burst, lost - k), kinds[(k // burst) % len(kinds)])
+                 for k in range(0, lost, burst))
+
+
+def test_bursts_chained_back_to_back_just_under_the_link_timeout_are_survived():
+    """Bursts of 4 lost answers chained back to back, as many as fit into the link timeout
+    (26 answers in a row: MOST_LOST): the run goes on, every resend is counted, the plate has
+    not skipped a step, and the trajectory is the clean line's bit for bit. (A fake clock
+    and a 1 ms round trip: exact, deterministic, no wall time.)"""
+    ctl = RegionPolicyController(PLANT, DEC)
+    runs = {}
+    for name, schedule in (("clean", ()), ("chained", chained_bursts(MOST_LOST))):
+        env, emu, port, events, clock = fake_time(seed=2, fault_schedule=schedule)
+        infos, failed = run(env, ctl, 200)
+        assert not failed and len(infos) == 201
+        runs[name] = (infos, env.link_stats(), emu, events)
+    (clean, clean_stats, clean_emu, _), (chained, stats, emu, events) = runs.values()
+    assert fault_runs(events) == [["drop"] * MOST_LOST]
+    assert stats["resends"] == stats["max_consecutive_resends"] == MOST_LOST
+    assert stats["gaps"]["silent"] == stats["timeouts"] == MOST_LOST
+    assert env.record_dict()["steps"]["resends"][CHAIN_SEQ] == MOST_LOST
+    # The longest time without a valid answer: 495 ms of waits and the 1 ms round trip.
+    assert stats["longest_gap_s"] == pytest.approx(0.495 + TRANSIT_S)
+    assert stats["longest_gap_s"] < SerialConfig().link_timeout_s
+    # Karn's rule: the resent exchange gave no round-trip sample.
+    assert stats["srtt_s"] == clean_stats["srtt_s"] == pytest.approx(TRANSIT_S)
+    assert stats["rto_s"] == SerialConfig().rto_min_s
+    assert clean_stats["resends"] == 0 and emu.frames == clean_emu.frames == 201
+    for a, b in zip(clean, chained):
+        for key in ("pos_m", "vel_m_s", "cmd_rad", "t_s"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    np.testing.assert_array_equal(clean_emu.state.pos_m, emu.state.pos_m)
+
+
+def test_chained_damaged_answers_are_resent_at_once():
+    """Bursts of damaged answers (corrupted, not lost) chained with bursts of losses: a
+    damaged answer ends its wait at once (one early resend per wait), so such a chain costs
+    less than the same number of losses: 32 lines in a row fit, more than MOST_LOST."""
+    lost = 32
+    schedule = chained_bursts(lost, kinds=("bad_checksum", "drop"))
+    env, emu, port, events, clock = fake_time(seed=2, fault_schedule=schedule)
+    infos, failed = run(env, RegionPolicyController(PLANT, DEC), 200)
+    stats = env.link_stats()
+    assert not failed and stats["max_consecutive_resends"] == lost > MOST_LOST
+    assert stats["discards"]["bad_checksum"] == stats["discards_total"] == lost // 2
+    assert stats["gaps"]["bad_checksum"] == lost // 2 and stats["gaps"]["silent"] == lost // 2
+    assert stats["timeouts"] < lost and stats["longest_gap_s"] < SerialConfig().link_timeout_s
+
+
+def test_a_loss_longer_than_the_link_timeout_ends_the_run_with_level(tmp_path):
+    """One answer more than the link timeout holds: after link_timeout_s the link is dead:
+    LEVEL (the plate's last line received), the record saved, SerialLinkError, and
+    stop_reason says why."""
+    record = tmp_path / "record.json"
+    config = SerialConfig(record_path=str(record))
+    env, emu, port, events, clock = fake_time(config=config, seed=2,
+                                              fault_schedule=chained_bursts(MOST_LOST + 1))
+    ctl = RegionPolicyController(PLANT, DEC)
+    with pytest.raises(SerialLinkError, match=rf"no valid POS with ack={CHAIN_SEQ} .* for "
+                                              rf"0\.500 s .* CMD resent {MOST_LOST} times"):
+        run(env, ctl, 200)
+    stats = env.link_stats()
+    assert events[-1]["ev"] == "level" and stats["levels_sent"] == 1
+    assert stats["stop_reason"] == "link_timeout" and stats["longest_gap_s"] >= 0.5
+    saved = json.loads(record.read_text())
+    assert saved["link"]["stop_reason"] == "link_timeout"
+    assert saved["steps"]["seq"] == list(range(CHAIN_SEQ))
+
+
+def test_emulator_fault_schedule_faults_exactly_its_lines():
+    """``fault_schedule`` drops or corrupts exactly the outgoing lines it names (counting
+    the answers to resends too), on top of the random faults, which stay where they were."""
+    def faults_of(config):
+        events = []
+        emu = PlateEmulator(PLANT, config, events.append)
+        outcome = []
+        for seq in range(300):
+            for _ in range(2 if seq % 50 == 0 else 1):  # every 50th CMD is also resent
+                out = emu.receive(pr.encode_cmd(seq, 0, 0), now=float(seq))
+                outcome.append(None if out and events[-1]["ev"] != "fault"
+                               else events[-1].get("reason", "drop"))
+        return outcome
+
+    random = dict(corrupt_rate=0.02, drop_rate=0.02)
+    schedule = ((10, 3, "drop"), (13, 2, "too_long"), (150, 1, "not_integer"))
+    base = faults_of(EmulatorConfig(**random))
+    scheduled = faults_of(EmulatorConfig(**random, fault_schedule=schedule))
+    for k, (a, b) in enumerate(zip(base, scheduled)):
+        expected = {10: "drop", 11: "drop", 12: "drop", 13: "too_long", 14: "too_long",
+                    150: "not_integer"}.get(k, a)
+        assert b == expected, k
+    assert sum(f is not None for f in base) > 5  # the random faults did fire
+    with pytest.raises(ValueError, match=r"kind 'lost' is unknown; allowed: \('drop', "):
+        EmulatorConfig(fault_schedule=((1, 2, "lost"),))
+    with pytest.raises(ValueError, match=r"count an integer >= 1"):
+        EmulatorConfig(fault_schedule=((1, 0, "drop"),))
+    from snnctl.cli.emulator import build_parser, config_from_args
+
+    args = build_parser().parse_args(["--fault-at", "5:4", "--fault-at", "9:4:bad_checksum"])
+    assert config_from_args(args).fault_schedule == ((5, 4, "drop"), (9, 4, "bad_checksum"))
+
+
+# --- streaming: the link timeout holds, whoever is silent -----------------------------------
+def streaming_fake(plant=PLANT, **emu_kw):
+    config = SerialConfig(timing="streaming")
+    return fake_time(plant=plant, config=config, mode="realtime", **emu_kw)
+
+
+def test_streaming_host_pause_longer_than_the_link_timeout_ends_the_run():
+    """A pause on the host mid-episode longer than link_timeout_s (the plate's watchdog has
+    levelled the plate meanwhile) ends the run: no CMD, LEVEL, SerialLinkError saying the
+    host was silent, stop_reason link_timeout. A shorter pause is ridden out, and the wait
+    between a reset and the first step does not count (the reset left the plate level)."""
+    env, emu, port, events, clock = streaming_fake(PLANT.replace(walls=True))
+    env.reset(seed=0)
+    clock.sleep(1.0)  # e.g. the caller's set-up after the reset
+    for _ in range(50):
+        obs, r, term, trunc, info = env.step(np.zeros(2))
+    clock.sleep(0.3)  # shorter than the link timeout
+    for _ in range(10):
+        env.step(np.full(2, 0.1))
+    stats = env.link_stats()
+    assert 0.3 <= stats["longest_gap_s"] < 0.5 and stats["resends"] == 0
+    cmds = len([e for e in events if e["ev"] == "cmd"])
+    clock.sleep(1.1)  # the review's 1.1 s gap
+    with pytest.raises(SerialLinkError, match=r"streaming; the last sent was seq 60\) for "
+                                              r"1\.1\d\d s \(link_timeout_s=0\.5\).* the host "
+                                              r"itself sent no CMD for the last 1\.1\d\d s .* "
+                                              r"CMD seq 61 was not sent; LEVEL sent"):
+        env.step(np.full(2, 0.1))
+    assert len([e for e in events if e["ev"] == "cmd"]) == cmds  # no CMD went out
+    assert any(e["ev"] == "watchdog" for e in events)
+    assert events[-1]["ev"] == "level"
+    stats = env.link_stats()
+    assert stats["stop_reason"] == "link_timeout" and stats["levels_sent"] == 1
+    assert stats["longest_gap_s"] == pytest.approx(1.1)
+
+
+def test_streaming_silent_plate_ends_the_run_at_the_link_timeout():
+    """The plate goes silent: the steps are predicted through the gaps, and exactly
+    link_timeout_s after the last sample (not at the end of a later gap's wait) LEVEL goes
+    out and SerialLinkError ends the run."""
+    env, emu, port, events, clock = streaming_fake(stall_after=40, stall_s=60.0)
+    env.reset(seed=0)
+    last_sample = None
+    with pytest.raises(SerialLinkError, match=r"no valid POS acking the CMDs sent "
+                                              r"\(streaming; .*\) for 0\.500 s"):
+        for _ in range(200):
+            obs, r, term, trunc, info = env.step(np.zeros(2))
+            if not info["predicted"]:
+                last_sample = clock()
+    assert clock() - last_sample == pytest.approx(0.5 + TRANSIT_S)  # (+ the LEVEL's write)
+    stats = env.link_stats()
+    wait_s = SerialConfig().gap_wait_periods * PLANT.control_period_s
+    assert stats["predicted_steps"] == int(0.5 / wait_s)  # then the last wait is cut short
+    assert events[-1]["ev"] == "level" and stats["stop_reason"] == "link_timeout"
+    assert stats["longest_gap_s"] == pytest.approx(0.5)
+
+
+# --- the session's LEVEL and why the env stopped --------------------------------------------
+def test_level_is_idempotent_counted_and_records_the_stop_reason():
+    env, emu, port, events, clock = fake_time()
+    assert env.level("interrupted") is False  # no port opened yet: nothing to level
+    assert env.link_stats()["stop_reason"] == "interrupted"
+    env.reset(seed=0)
+    assert env.link_stats()["stop_reason"] is None  # a reset runs again
+    for _ in range(5):
+        env.step(np.zeros(2))
+    assert env.level() is True and env.level("error") is True
+    stats = env.link_stats()
+    assert stats["levels_sent"] == 1 and stats["stop_reason"] == "completed"
+    assert [e["ev"] for e in events].count("level") == 1 and events[-1]["ev"] == "level"
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(2))  # the episode is over
+    env.close()
+    assert env.level() is True  # LEVEL was the last line; the port is closed
+    assert env.link_stats()["levels_sent"] == 1
+    assert env.link_stats()["stop_reason"] == "completed"
+    with pytest.raises(ValueError, match=r"reason='done' is unknown; allowed: \('completed'"):
+        env.level("done")
+
+
+@pytest.mark.parametrize("fault, reason", [
+    ("interrupt", "interrupted"), ("err", "plate_error"), ("nan", "error"),
+    ("gone", "link_lost")])
+def test_the_env_records_why_it_stopped(fault, reason):
+    """An exit inside step() sets the stop reason (the env's wins over the caller's later
+    one) and LEVEL goes out."""
+    class Faulty(TransitPort):
+        armed = False
+
+        def write(self, data):
+            if self.armed and data.startswith(b"$CMD"):
+                if fault == "interrupt":
+                    raise KeyboardInterrupt
+                raise OSError("device unplugged")
+            return super().write(data)
+
+    clock = FakeClock()
+    events = []
+    emu = PlateEmulator(PLANT, EmulatorConfig(), events.append)
+    port = Faulty(emu, clock)
+    env = SerialPlateEnv(SerialConfig(), params=PLANT, decision=DEC, port=port, clock=clock,
+                         sleep=clock.sleep)
+    env.reset(seed=0)
+    env.step(np.zeros(2))
+    expected = {"interrupt": KeyboardInterrupt, "err": PlateFaultError, "nan": ValueError,
+                "gone": SerialLinkError}[fault]
+    with pytest.raises(expected):
+        if fault == "err":
+            port.inject(pr.encode(pr.Err(3, "servo")))
+        elif fault == "nan":
+            env.step(np.array([np.nan, 0.0]))
+        port.armed = fault in ("interrupt", "gone")
+        env.step(np.zeros(2))
+    env.level("completed")
+    stats = env.link_stats()
+    assert stats["stop_reason"] == reason and stats["levels_sent"] == 1
+    assert events[-1]["ev"] == "level"
+
+
+def test_a_port_that_cannot_open_is_a_lost_link_with_nothing_to_level(tmp_path):
+    from snnctl.hardware import PortOpenError
+
+    env = SerialPlateEnv(SerialConfig(url=str(tmp_path / "no-such-tty")), params=PLANT,
+                         decision=DEC)
+    with pytest.raises(PortOpenError):
+        env.reset(seed=0)
+    assert env.link_stats()["stop_reason"] == "link_lost"
+    assert env.level() is False and env.link_stats()["levels_sent"] == 0

@@ -21,6 +21,8 @@ from snnctl.hardware.emulator import (
     IDLE_POLL_S,
     MODES,
     READ_CHUNK_BYTES,
+    SCHEDULE_DROP,
+    SCHEDULE_KINDS,
     STOP_GRACE_S,
     WATCHDOG_S,
     EmulatorConfig,
@@ -139,6 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a fault repeats for this many consecutive lines (default: 1)")
     f.add_argument("--fault-max-consecutive", type=int, default=0,
                    help="at most this many faulted lines in a row (0: no limit)")
+    f.add_argument("--fault-at", action="append", default=[], metavar="FIRST:COUNT[:KIND]",
+                   help="a scheduled fault, repeatable: the lines FIRST .. FIRST+COUNT-1 the "
+                        "plate sends (counted from 0, answers to resends included) are dropped "
+                        f"or corrupted; KIND is one of {', '.join(SCHEDULE_KINDS)} (default: "
+                        f"{SCHEDULE_DROP})")
     f.add_argument("--latency-s", type=float, default=0.0,
                    help="extra delay before each line, s (default: 0)")
     f.add_argument("--jitter-s", type=float, default=0.0,
@@ -166,6 +173,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def fault_schedule_from_args(items: Sequence[str]) -> tuple[tuple[int, int, str], ...]:
+    """The ``--fault-at FIRST:COUNT[:KIND]`` flags as an ``EmulatorConfig.fault_schedule``;
+    ``ValueError`` naming a flag that does not parse."""
+    out = []
+    for item in items:
+        parts = item.split(":")
+        if len(parts) not in (2, 3):
+            raise ValueError(f"--fault-at {item!r} must be FIRST:COUNT or FIRST:COUNT:KIND")
+        try:
+            first, count = int(parts[0]), int(parts[1])
+        except ValueError:
+            raise ValueError(f"--fault-at {item!r}: FIRST and COUNT must be integers") from None
+        out.append((first, count, parts[2] if len(parts) == 3 else SCHEDULE_DROP))
+    return tuple(out)
+
+
 def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
     return EmulatorConfig(
         mode=args.mode, seed=args.seed, watchdog_s=args.watchdog_s, respawn_s=args.respawn_s,
@@ -173,7 +196,8 @@ def config_from_args(args: argparse.Namespace) -> EmulatorConfig:
         burst_len=args.burst_len, fault_max_consecutive=args.fault_max_consecutive,
         latency_s=args.latency_s, jitter_s=args.jitter_s, stall_after=args.stall_after,
         stall_s=args.stall_s, disconnect_after=args.disconnect_after,
-        touch_loss_after=args.touch_loss_after, touch_loss_frames=args.touch_loss_frames)
+        touch_loss_after=args.touch_loss_after, touch_loss_frames=args.touch_loss_frames,
+        fault_schedule=fault_schedule_from_args(args.fault_at))
 
 
 class _Stop(Exception):

@@ -143,17 +143,46 @@ class SerialConfig:
     timing: str = "lockstep"
     """"lockstep": one POS per CMD; "streaming": the plate streams POS at its own rate."""
     read_timeout_s: float = 0.1
-    """Longest wait for the POS answering a CMD (or the HELLO answer) before the line is sent
-    again with the same seq; the resends go on until :attr:`link_timeout_s`."""
+    """The resend timeout (RTO) before any round trip has been measured: how long the first
+    request (the HELLO, or the first CMD without a handshake) waits for its answer before it
+    is sent again. From the first answer on, the RTO follows the measured round trips
+    (:attr:`rto_min_s` .. :attr:`rto_max_s`, RFC 6298: ``docs/reference/protocol.md``). The
+    resends of a request go on until :attr:`link_timeout_s`. Within ``rto_min_s`` ..
+    ``rto_max_s``."""
+    rto_min_s: float = 0.005
+    """Floor of the RTO: a request is never resent sooner than this after its last send for
+    lack of an answer. A few ms: above a pseudo-terminal's ~1 ms round trip and the
+    scheduling jitter of a loaded host; on a pty it lets the link timeout hold 20 resends."""
+    rto_max_s: float = 0.1
+    """Ceiling of the RTO and of its backoff (the fixed read timeout of revision 1.1 before
+    resend pacing): however slow the round trips, a request waiting this long is resent."""
+    rtt_alpha: float = 0.125
+    """Weight of a new round trip in the smoothed round trip SRTT (RFC 6298's alpha, 1/8);
+    in (0, 1]."""
+    rtt_beta: float = 0.25
+    """Weight of a new deviation in the round-trip variation RTTVAR (RFC 6298's beta, 1/4);
+    in (0, 1]."""
+    rto_k: float = 4.0
+    """RTO = SRTT + rto_k * RTTVAR (RFC 6298's K), then clamped to ``rto_min_s`` ..
+    ``rto_max_s``; > 0."""
+    rto_backoff: float = 2.0
+    """Each successive timeout of one request multiplies its wait by this (exponential
+    backoff; the next request starts again from the RTO); >= 1 (1: no backoff)."""
+    rto_backoff_cap: float = 4.0
+    """The backed-off wait of a request is at most this many times the RTO it started with
+    (and never above ``rto_max_s``): with the defaults a pty's waits run 5, 10, 20, 20, ...
+    ms; >= 1."""
     link_timeout_s: float = 0.5
     """The link is dead after this long without a valid POS (the plate's watchdog: it goes
     level by itself after 0.5 s without a CMD): LEVEL, the record saved, an error. Lock-step:
-    counted from a CMD's first send; streaming: from the last accepted sample."""
+    counted from a CMD's first send; streaming: from the last accepted sample of the episode
+    (the wait between a reset and the episode's first step excepted), whatever was silent,
+    the plate or the host. At least ``rto_max_s``."""
     resend_on_discard: bool = True
-    """Lock-step: when a discarded line arrives while a POS is awaited (the plate answers each
-    CMD with one line, so it was the answer, damaged), resend at once instead of waiting out
-    the read timeout; at most once per ``read_timeout_s``, so an echoing line cannot start a
-    resend storm."""
+    """When a discarded line arrives while an answer is awaited (the plate answers each CMD
+    with one line, so it was the answer, damaged), resend at once instead of waiting out the
+    RTO; at most once per wait (the request's current, backed-off RTO), so an echoing line
+    cannot start a resend storm."""
     gap_wait_periods: float = 1.5
     """Streaming: a step whose CMD is not acked by a sample within this many control periods
     is a gap; the observer predicts the step's observation."""
@@ -164,7 +193,8 @@ class SerialConfig:
     handshake: bool = True
     """Send HELLO when the port opens and require a protocol v1 answer."""
     hello_timeout_s: float = 1.0
-    """Longest wait for the HELLO answer; HELLO is resent every ``read_timeout_s`` meanwhile."""
+    """Longest wait for the HELLO answer; HELLO is resent meanwhile, first after
+    ``read_timeout_s`` (no round trip is known yet), then with backoff."""
     max_tilt_rad: float = 0.10
     """Host tilt limit per axis; the wire tilt never exceeds min(this, rig servo limit)."""
     rig: str = "emulator"
@@ -182,15 +212,14 @@ class SerialConfig:
         if not isinstance(self.baudrate, int) or self.baudrate <= 0:
             raise ValueError(f"baudrate={self.baudrate!r} must be a positive integer")
         for f in ("read_timeout_s", "link_timeout_s", "touch_lost_s", "reset_wait_s",
-                  "hello_timeout_s", "max_tilt_rad", "gap_wait_periods"):
+                  "hello_timeout_s", "max_tilt_rad", "gap_wait_periods", "rto_min_s",
+                  "rto_max_s", "rtt_alpha", "rtt_beta", "rto_k", "rto_backoff",
+                  "rto_backoff_cap"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
                     or v <= 0:
                 raise ValueError(f"{f}={v!r} must be a finite number > 0")
-        if self.link_timeout_s < self.read_timeout_s:
-            raise ValueError(f"link_timeout_s={self.link_timeout_s!r} must be >= read_timeout_s="
-                             f"{self.read_timeout_s!r} (the link is judged over at least one "
-                             "read timeout)")
+        self._check_resend_pacing()
         if self.gap_wait_periods < 1.0:
             raise ValueError(f"gap_wait_periods={self.gap_wait_periods!r} must be >= 1 (a "
                              "sample is due one control period after the CMD)")
@@ -202,6 +231,29 @@ class SerialConfig:
                              "integer >= 1")
         if self.rig not in RIG_PRESETS:
             raise ValueError(f"rig={self.rig!r} is unknown; allowed: {sorted(RIG_PRESETS)}")
+
+    def _check_resend_pacing(self) -> None:
+        """The RTO's bounds and constants fit together (each is already a finite number > 0)."""
+        if self.rto_min_s > self.rto_max_s:
+            raise ValueError(f"rto_min_s={self.rto_min_s!r} must be <= rto_max_s="
+                             f"{self.rto_max_s!r} (the floor of the resend timeout cannot lie "
+                             "above its ceiling)")
+        if not self.rto_min_s <= self.read_timeout_s <= self.rto_max_s:
+            raise ValueError(f"read_timeout_s={self.read_timeout_s!r} must lie within rto_min_s="
+                             f"{self.rto_min_s!r} .. rto_max_s={self.rto_max_s!r} (it is the "
+                             "resend timeout before any round trip is measured)")
+        if self.link_timeout_s < self.rto_max_s:
+            raise ValueError(f"link_timeout_s={self.link_timeout_s!r} must be >= rto_max_s="
+                             f"{self.rto_max_s!r} (the link is judged over at least one "
+                             "longest resend timeout)")
+        for f in ("rtt_alpha", "rtt_beta"):
+            if getattr(self, f) > 1.0:
+                raise ValueError(f"{f}={getattr(self, f)!r} must be in (0, 1] (the weight of a "
+                                 "new sample in a running mean)")
+        for f in ("rto_backoff", "rto_backoff_cap"):
+            if getattr(self, f) < 1.0:
+                raise ValueError(f"{f}={getattr(self, f)!r} must be >= 1 (a backed-off wait is "
+                                 "never shorter than the RTO; 1: no backoff)")
 
     @property
     def calibration(self) -> RigCalibration:

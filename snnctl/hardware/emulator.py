@@ -24,11 +24,13 @@ Fault injection (each a flag; random draws come from ``--seed``): ``--corrupt-ra
 are logged with the reason the host must count), ``--burst-len N`` (a fault, once drawn,
 repeats for N consecutive lines: the same kind, the same reason; the rates are those of a
 burst starting), ``--fault-max-consecutive`` (at most this many faulted lines in a row, 0:
-no limit, the default — faults are independent draws), ``--latency-s`` + ``--jitter-s``
-(extra delay before each line), ``--stall-after N --stall-s S`` (after N POS frames nothing
-passes for S s), ``--disconnect-after N`` (after N POS frames the emulator closes the
-terminal and exits), ``--touch-loss-after N --touch-loss-frames M`` (POS frames N..N+M-1
-report touch = 0).
+no limit, the default — faults are independent draws), ``--fault-at FIRST:COUNT[:KIND]`` (a
+deterministic schedule: the lines FIRST .. FIRST+COUNT-1 the plate sends are dropped, or
+corrupted for reason KIND; repeatable, so that bursts can be chained back to back),
+``--latency-s`` + ``--jitter-s`` (extra delay before each line), ``--stall-after N
+--stall-s S`` (after N POS frames nothing passes for S s), ``--disconnect-after N`` (after N
+POS frames the emulator closes the terminal and exits), ``--touch-loss-after N
+--touch-loss-frames M`` (POS frames N..N+M-1 report touch = 0).
 
 ``--log PATH`` appends one JSON object per line (JSON Lines, flushed per event so that the
 log survives a kill) for every line received (``cmd`` with the raw wire tilt, ``level``,
@@ -66,6 +68,36 @@ FAULT_STREAM = 1
 that faults do not change the ball's trajectory)."""
 EXIT_DISCONNECT = 3
 """Exit status after ``--disconnect-after``."""
+SCHEDULE_DROP = "drop"
+"""The kind of a scheduled fault that drops its lines (``EmulatorConfig.fault_schedule``)."""
+SCHEDULE_KINDS = (SCHEDULE_DROP,) + tuple(r.value for r in CORRUPTIONS)
+"""The kinds of a scheduled fault."""
+
+
+def _schedule(entries: object) -> tuple[tuple[int, int, str], ...]:
+    """``entries`` as a checked fault schedule (:attr:`EmulatorConfig.fault_schedule`);
+    ``ValueError`` naming a bad entry."""
+    out = []
+    try:
+        items = list(entries)  # type: ignore[call-overload]
+    except TypeError:
+        raise ValueError(f"fault_schedule={entries!r} must be a sequence of (first, count, "
+                         "kind)") from None
+    for entry in items:
+        try:
+            first, count, kind = entry
+        except (TypeError, ValueError):
+            raise ValueError(f"fault_schedule entry {entry!r} must be (first, count, kind)") \
+                from None
+        if isinstance(first, bool) or not isinstance(first, int) or first < 0 \
+                or isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            raise ValueError(f"fault_schedule entry {entry!r}: first must be an integer >= 0 "
+                             "and count an integer >= 1")
+        if kind not in SCHEDULE_KINDS:
+            raise ValueError(f"fault_schedule entry {entry!r}: kind {kind!r} is unknown; "
+                             f"allowed: {SCHEDULE_KINDS}")
+        out.append((first, count, str(kind)))
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -106,6 +138,12 @@ class EmulatorConfig:
     """First POS frame reporting touch = 0 (-1: never)."""
     touch_loss_frames: int = 0
     """Number of POS frames reporting touch = 0."""
+    fault_schedule: tuple[tuple[int, int, str], ...] = ()
+    """Deterministic faults, each ``(first, count, kind)``: the outgoing lines ``first`` ..
+    ``first + count - 1`` (counting every line the plate produces from 0: HELLO answers,
+    POS, answers to resends) are dropped (``kind`` :data:`SCHEDULE_DROP`) or corrupted for
+    that :data:`CORRUPTIONS` reason, whatever the random draws say (which are still drawn,
+    so the random faults elsewhere stay the same)."""
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -132,6 +170,7 @@ class EmulatorConfig:
                              f"{self.fault_max_consecutive!r}: no burst could happen")
         if self.touch_loss_frames < 0:
             raise ValueError(f"touch_loss_frames={self.touch_loss_frames!r} must be >= 0")
+        object.__setattr__(self, "fault_schedule", _schedule(self.fault_schedule))
         pr._check_text("firmware_id", self.firmware_id)
 
 
@@ -190,6 +229,9 @@ class PlateEmulator:
         self.burst_fault: pr.Reject | None = None
         """The current burst's corruption reason (None: a burst of drops)."""
         self.corruption_index = 0
+        self.lines_out = 0
+        """Lines the plate has produced so far (the line index of
+        :attr:`EmulatorConfig.fault_schedule`)."""
         self.injected: dict[str, int] = {"drop": 0, **{k.value: 0 for k in CORRUPTIONS}}
         self.last_cmd_wall: float | None = None
         """Wall time (s) of the last CMD obeyed (None: none yet; the watchdog waits)."""
@@ -230,14 +272,30 @@ class PlateEmulator:
         return pr.encode_pos(self.ack, t_us, int(xy[0]), int(xy[1]), touch)
 
     # --- output with faults ----------------------------------------------------------
+    def _scheduled(self, index: int) -> str | None:
+        """The scheduled fault kind of outgoing line ``index`` (None: none)."""
+        for first, count, kind in self.config.fault_schedule:
+            if first <= index < first + count:
+                return kind
+        return None
+
     def _emit(self, line: bytes, now: float) -> list[tuple[bytes, float]]:
         cfg = self.config
+        index = self.lines_out
+        self.lines_out += 1
         if now < self.stall_until:
             self._log({"ev": "fault", "kind": "stall", "line": line.decode("ascii").strip()})
             return []
         delay = cfg.latency_s + (self._fault_rng.uniform(0.0, cfg.jitter_s)
                                  if cfg.jitter_s > 0 else 0.0)
         u = self._fault_rng.random()  # drawn for every line: the draws stay line-aligned
+        scheduled = self._scheduled(index)
+        if scheduled is not None:
+            if self.burst_left > 0:  # a random burst runs on underneath
+                self.burst_left -= 1
+            self.consecutive_faults += 1
+            return self._fault(line, None if scheduled == SCHEDULE_DROP
+                               else pr.Reject(scheduled), delay, scheduled=True)
         if self.burst_left > 0:
             self.burst_left -= 1
         elif u < cfg.drop_rate + cfg.corrupt_rate and self._burst_fits():
@@ -252,14 +310,20 @@ class PlateEmulator:
             self.stats.frames_sent += 1
             return [(line, delay)]
         self.consecutive_faults += 1
+        return self._fault(line, self.burst_fault, delay, scheduled=False)
+
+    def _fault(self, line: bytes, kind: pr.Reject | None, delay: float, scheduled: bool
+               ) -> list[tuple[bytes, float]]:
+        """Drop ``line`` (``kind`` None) or send it corrupted for reason ``kind`` after
+        ``delay`` s; logged (``scheduled``: from the fault schedule)."""
         text = line.decode("ascii").strip()
-        if self.burst_fault is None:
+        if kind is None:
             self.injected["drop"] += 1
-            self._log({"ev": "fault", "kind": "drop", "line": text})
+            self._log({"ev": "fault", "kind": "drop", "line": text, "scheduled": scheduled})
             return []
-        kind = self.burst_fault
         self.injected[kind.value] += 1
-        self._log({"ev": "fault", "kind": "corrupt", "reason": kind.value, "line": text})
+        self._log({"ev": "fault", "kind": "corrupt", "reason": kind.value, "line": text,
+                   "scheduled": scheduled})
         return [(corrupt_line(line, kind), delay)]
 
     def _burst_fits(self) -> bool:
@@ -348,26 +412,48 @@ class PlateEmulator:
 
 
 class InProcessPort:
-    """A pyserial-like port wired to a :class:`PlateEmulator` in the same process (lock-step
-    tests without a pseudo-terminal). Line delays are ignored; ``read`` waits ``timeout``
-    when nothing is queued, like a silent serial line."""
+    """A pyserial-like port wired to a :class:`PlateEmulator` in the same process (tests
+    without a pseudo-terminal). Line delays are ignored; ``read`` waits ``timeout`` when
+    nothing is queued, like a silent serial line.
 
-    def __init__(self, emulator: PlateEmulator):
+    ``clock`` (monotonic s) and ``sleep`` are :func:`time.monotonic` and :func:`time.sleep`
+    unless given: with a fake clock whose ``sleep`` advances it, a run is deterministic and
+    takes no wall time. In the emulator's real-time mode the port streams one POS per
+    control period of that clock (:meth:`PlateEmulator.tick`, caught up whenever the port is
+    used).
+    """
+
+    def __init__(self, emulator: PlateEmulator, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep):
         self.emulator = emulator
         self.timeout: float | None = 0.1
         self._out = bytearray()
         self.is_open = True
         self.written = bytearray()
+        self._clock, self._sleep = clock, sleep
+        self._next_tick = clock() + emulator.plant.control_period_s
+
+    def _pump(self) -> None:
+        """Real-time mode: the POS lines of the control periods that have passed."""
+        if self.emulator.config.mode != "realtime":
+            return
+        period = self.emulator.plant.control_period_s
+        while self._clock() >= self._next_tick:
+            for line, _ in self.emulator.tick(self._next_tick):
+                self._out += line
+            self._next_tick += period
 
     @property
     def in_waiting(self) -> int:
+        self._pump()
         return len(self._out)
 
     def write(self, data: bytes) -> int:
         if not self.is_open:
             raise OSError("port closed")
+        self._pump()
         self.written += data
-        for line, _ in self.emulator.receive(bytes(data), time.monotonic()):
+        for line, _ in self.emulator.receive(bytes(data), self._clock()):
             self._out += line
         return len(data)
 
@@ -378,14 +464,21 @@ class InProcessPort:
     def read(self, size: int = 1) -> bytes:
         if not self.is_open:
             raise OSError("port closed")
+        self._pump()
         if not self._out:
-            time.sleep(self.timeout or 0.0)
-            return b""
+            wait = self.timeout or 0.0
+            if self.emulator.config.mode == "realtime":  # wake up for the next sample
+                wait = min(wait, max(self._next_tick - self._clock(), 0.0))
+            self._sleep(wait)
+            self._pump()
+            if not self._out:
+                return b""
         data = bytes(self._out[:size])
         del self._out[:size]
         return data
 
     def reset_input_buffer(self) -> None:
+        self._pump()
         self._out.clear()
 
     def flush(self) -> None:
