@@ -1280,3 +1280,29 @@ def test_a_port_that_cannot_open_is_a_lost_link_with_nothing_to_level(tmp_path):
         env.reset(seed=0)
     assert env.link_stats()["stop_reason"] == "link_lost"
     assert env.level() is False and env.link_stats()["levels_sent"] == 0
+
+
+def test_pty_a_finished_run_levels_the_plate_before_it_writes_anything(tmp_path, monkeypatch):
+    """On a normal end, LEVEL reaches the plate before the first output is written (within
+    the plate's watchdog, long before the figures), it is counted in metrics.json, and both
+    the run and the link say why the run stopped."""
+    from snnctl.metrics import MetricsParams
+    from snnctl.runs import session as runner
+
+    seen_level: list[bool] = []
+    write = runner.write_trajectory_csv
+
+    with Emulator(tmp_path, "--seed", "2") as emu:
+        def first_write(*args, **kwargs):
+            seen_level.append(emu.wait_for("level", timeout_s=0.4))
+            return write(*args, **kwargs)
+
+        monkeypatch.setattr(runner, "write_trajectory_csv", first_write)
+        spec = runner.RunSpec(mode="serial", steps=300, plant=PLANT, task=DEC,
+                              controller="lqr", metrics=MetricsParams(nperseg=64),
+                              serial=SerialConfig(url=emu.path), progress="none",
+                              plots=False, checkpoint_every=0, tb_every=0, tb_scalar_every=0)
+        metrics = runner.run(spec, tmp_path / "run")
+    assert seen_level[0] is True
+    assert metrics["link"]["levels_sent"] >= 1
+    assert metrics["stop_reason"] == "completed" and metrics["link"]["stop_reason"] == "completed"

@@ -144,9 +144,11 @@ class BallOnPlateEnv(gym.Env):
         obs = self.batch.observation()[0]
         return obs, float(axis_reward.sum()), bool(failed[0]), False, self._info(axis_reward)
 
-    def level(self) -> None:
-        """What the run does the moment its loop stops stepping the plate (a real plate's
-        env sends LEVEL): a simulated plate needs nothing, and its state is left as it is."""
+    def level(self, reason: str = "completed") -> bool:
+        """What the run does the moment its loop stops stepping the plate, for ``reason``
+        (a real plate's env sends LEVEL): a simulated plate needs nothing, and its state is
+        left as it is. Returns True (it is as safe as it gets)."""
+        return True
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -313,13 +313,6 @@ class SerialPlateEnv(gym.Env):
         self.link.level()
         self._save_if_configured()
 
-    def level(self) -> None:
-        """Send LEVEL now (the run's loop has stopped stepping the plate), unless it was the
-        last line sent; counted in ``link_stats()["levels_sent"]``. Never raises; the port
-        stays open."""
-        if self.link is not None:
-            self.link.level()
-
     def _resends(self) -> int:
         return self.link.stats.resends if self.link is not None else 0
 

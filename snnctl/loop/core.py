@@ -36,6 +36,9 @@ from snnctl.plants.base import Plant
 
 US_PER_S = 1e6
 """Microseconds per second (``decision_us``)."""
+STOP_COMPLETED, STOP_INTERRUPTED, STOP_ERROR = "completed", "interrupted", "error"
+"""Why the loop stopped stepping (:meth:`~snnctl.plants.base.Plant.halt`'s ``reason``): every
+step done, a callback asked it to stop (a signal), or an exception."""
 
 
 @dataclass(frozen=True)
@@ -140,14 +143,16 @@ class ClosedLoop:
         for cb in self.callbacks:
             cb.on_start(self)
         stop = False
+        reason = STOP_ERROR
         try:
             while not stop and not self.done():
                 row = self.step()
                 for cb in self.callbacks:
                     cb.on_step(self, row)
                 stop = any(cb.should_stop() for cb in self.callbacks)
+            reason = STOP_COMPLETED if self.done() else STOP_INTERRUPTED
         finally:
-            self.plant.halt(self.env)        # (a real plate is levelled before anything else)
+            self.plant.halt(self.env, reason)  # (a real plate is levelled before anything else)
         completed = self.done()
         for cb in self.callbacks:
             cb.on_end(self, completed)

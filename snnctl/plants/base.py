@@ -100,10 +100,11 @@ class Plant:
         """Compile (or load from numba's cache) the compiled kernels its env runs, before the
         first timed step (default: none)."""
 
-    def halt(self, env: Any) -> None:
-        """Make the plant safe the moment the closed loop stops stepping it (done, an error,
-        a signal), before any output is written: nothing for a simulation (the default); a
-        real plate is levelled."""
+    def halt(self, env: Any, reason: str) -> None:
+        """Make the plant safe the moment the closed loop stops stepping it, before any
+        output is written; ``reason``: why it stopped (``completed``, ``interrupted``,
+        ``error``: :data:`snnctl.loop.core.STOP_COMPLETED` ...). Nothing for a simulation (the
+        default); a real plate is levelled."""
 
     def make_env(self, run_dir: Path | None) -> Any:
         """The run's env (Gymnasium API)."""

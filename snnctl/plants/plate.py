@@ -141,8 +141,8 @@ class PlatePlant(Plant):
     def make_env(self, run_dir: Path | None) -> Any:
         return ENVS[self.spec.mode](self.spec, run_dir)
 
-    def halt(self, env: Any) -> None:
-        env.unwrapped.level()          # (both plate envs: a real plate's sends LEVEL)
+    def halt(self, env: Any, reason: str) -> None:
+        env.unwrapped.level(reason)    # (both plate envs: a real plate's sends LEVEL)
 
     def env_action(self, action: np.ndarray) -> Any:
         return np.asarray(action, dtype=np.float32)
