@@ -61,7 +61,7 @@ comparison only orders the groups)."""
 
 NON_METRIC_KEYS = ("steps", "seed", "controller", "mode", "completed", "params",
                    "eval_start_step", "eval_steps", "position_source", "error", "env_steps",
-                   "wall_s", "backend")
+                   "wall_s", "compile_s", "backend", "stop_reason", "plant_kind")
 """Keys of a metrics dict that describe the run rather than score it (not averaged)."""
 
 
