@@ -260,60 +260,94 @@ def _cell(metric: str, s: Stat, total: int, scale: float) -> str:
     return _fmt(Stat(s.mean * scale, half, s.n), total)
 
 
-def summary_md(groups: Sequence[GroupSummary], keys: Sequence[str], names: Sequence[str],
-               records: Sequence[RunRecord], figures: Sequence[Path], confidence: float,
-               command: str, notes: Sequence[str], curve_lines: Sequence[str] = (),
-               params_of: dict[str, Any] | None = None) -> str:
+@dataclass(frozen=True)
+class Comparison:
+    """The comparison of runs a report states: the runs, their groups and the metrics."""
+
+    groups: Sequence[GroupSummary]
+    keys: Sequence[str]
+    """What the runs are grouped by."""
+    names: Sequence[str]
+    """The metrics tabulated."""
+    records: Sequence[RunRecord]
+    """Every run found, averaged or not."""
+    confidence: float
+
+
+@dataclass(frozen=True)
+class ReportText:
+    """What ``summary.md`` says besides the comparison."""
+
+    command: str
+    figures: Sequence[Path] = ()
+    notes: Sequence[str] = ()
+    curve_lines: Sequence[str] = ()
+    """The learning curves' section (:mod:`.curves`)."""
+    params_of: dict[str, Any] | None = None
+    """The metrics of a run whose evaluation parameters the report states."""
+
+
+def summary_md(cmp: Comparison, text: ReportText) -> str:
     """Text of ``summary.md``: the comparison of the runs (when there are any) — the main
     table (:data:`MAIN_COLUMNS`: the training each row had, then the paper's metrics), every
-    metric, the verdicts, the runs not averaged — then ``curve_lines`` (the learning curves,
-    :mod:`.curves`), the notes and the figures."""
-    pct = f"{confidence * 100:g} %"
-    lines = ["# Comparison", "", f"Command: `{command}`", ""]
-    if params_of:
-        lines += [_params_line(params_of), ""]
-    if records:
-        lines += [f"Runs found: {len(records)}; averaged: "
-                  f"{sum(r.status == STATUS_OK for r in records)}. Grouped by: "
-                  f"{', '.join(keys)}. Cells: mean ± half width of the {pct} Student-t "
+    metric, the verdicts, the runs not averaged — then the learning curves, the notes and the
+    figures."""
+    lines = ["# Comparison", "", f"Command: `{text.command}`", ""]
+    if text.params_of:
+        lines += [_params_line(text.params_of), ""]
+    if cmp.records:
+        pct = f"{cmp.confidence * 100:g} %"
+        lines += [f"Runs found: {len(cmp.records)}; averaged: "
+                  f"{sum(r.status == STATUS_OK for r in cmp.records)}. Grouped by: "
+                  f"{', '.join(cmp.keys)}. Cells: mean ± half width of the {pct} Student-t "
                   f"confidence interval across runs (seeds); (n=k/N) when only k of the N runs "
                   f"have a value. Training: env steps (summed over all training plates) and "
                   f"wall time of the controller's training before the scored steps (0: none; "
                   f"the online BDM-SNN learns during them).", ""]
-    if groups:
-        main = [(m, head, scale) for m, head, scale in MAIN_COLUMNS if m in names]
-        lines += ["## Table", "",
-                  "| group | runs | " + " | ".join(h for _, h, _ in main) + " |",
-                  "|---|---|" + "---|" * len(main)]
-        for g in groups:
-            cells = [_cell(m, g.stats[m], len(g.runs), scale) for m, _, scale in main]
-            lines.append(f"| {g.label} | {g.n_found_label} | " + " | ".join(cells) + " |")
-        lines += ["", "### Every metric", "",
-                  "| group | runs | " + " | ".join(names) + " |",
-                  "|---|---|" + "---|" * len(names)]
-        for g in groups:
-            cells = [_fmt(g.stats[m], len(g.runs)) for m in names]
-            lines.append(f"| {g.label} | {len(g.runs)} | " + " | ".join(cells) + " |")
-        lines += ["", "## Verdicts", ""]
-        lines += [f"- {verdict(m, groups)}" for m in names if m not in NO_VERDICT]
-        lines.append("")
-    elif records:
+    if cmp.groups:
+        lines += _table_lines(cmp)
+    elif cmp.records:
         lines += ["No complete, readable run to average.", ""]
-    if records:
-        bad = [r for r in records if r.status != STATUS_OK]
-        lines += ["## Runs not averaged", ""]
-        if bad:
-            lines += [f"- `{r.path}` ({group_label(keys, r.group) if r.group else '?'}): "
-                      f"{r.status} — {r.reason}" for r in bad]
-        else:
-            lines.append("None: every run found was complete and readable.")
-        lines.append("")
-    lines += list(curve_lines)
-    if notes:
-        lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
-    if figures:
-        lines += ["## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figures] + [""]
+    if cmp.records:
+        lines += _not_averaged_lines(cmp)
+    lines += list(text.curve_lines)
+    if text.notes:
+        lines += ["## Notes", ""] + [f"- {n}" for n in text.notes] + [""]
+    if text.figures:
+        lines += ["## Figures", ""] + [f"![{f.stem}]({f.name})" for f in text.figures] + [""]
     return "\n".join(lines)
+
+
+def _table_lines(cmp: Comparison) -> list[str]:
+    """The main table, every metric and the verdicts."""
+    main = [(m, head, scale) for m, head, scale in MAIN_COLUMNS if m in cmp.names]
+    lines = ["## Table", "",
+             "| group | runs | " + " | ".join(h for _, h, _ in main) + " |",
+             "|---|---|" + "---|" * len(main)]
+    for g in cmp.groups:
+        cells = [_cell(m, g.stats[m], len(g.runs), scale) for m, _, scale in main]
+        lines.append(f"| {g.label} | {g.n_found_label} | " + " | ".join(cells) + " |")
+    lines += ["", "### Every metric", "",
+              "| group | runs | " + " | ".join(cmp.names) + " |",
+              "|---|---|" + "---|" * len(cmp.names)]
+    for g in cmp.groups:
+        cells = [_fmt(g.stats[m], len(g.runs)) for m in cmp.names]
+        lines.append(f"| {g.label} | {len(g.runs)} | " + " | ".join(cells) + " |")
+    lines += ["", "## Verdicts", ""]
+    lines += [f"- {verdict(m, cmp.groups)}" for m in cmp.names if m not in NO_VERDICT]
+    return lines + [""]
+
+
+def _not_averaged_lines(cmp: Comparison) -> list[str]:
+    """The runs found but not averaged, with why."""
+    bad = [r for r in cmp.records if r.status != STATUS_OK]
+    lines = ["## Runs not averaged", ""]
+    if bad:
+        lines += [f"- `{r.path}` ({group_label(cmp.keys, r.group) if r.group else '?'}): "
+                  f"{r.status} — {r.reason}" for r in bad]
+    else:
+        lines.append("None: every run found was complete and readable.")
+    return lines + [""]
 
 
 DEFAULT_PLANT_KIND = "plate"
@@ -415,7 +449,7 @@ def compare(paths: Sequence[Path], out: Path, group_by: Sequence[str] = (),
     atomic_write_text(out / "summary.csv", summary_csv(rows, csv_keys, csv_names))
     if records:
         atomic_write_text(out / "runs.csv", runs_csv(records, keys))
-    atomic_write_text(out / "summary.md", summary_md(groups, keys, names, records, figures,
-                                                     confidence, command, notes, curve_lines,
-                                                     first_ok))
+    atomic_write_text(out / "summary.md", summary_md(
+        Comparison(groups, keys, names, records, confidence),
+        ReportText(command, figures, notes, curve_lines, first_ok)))
     return groups, records + curve_runs

@@ -263,11 +263,8 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
              run: Mapping[str, Any]) -> dict[str, Any]:
     """The graph's metadata (see :func:`to_nir`): nested dicts of strings, numbers and arrays
     (what ``nir.write`` stores and ``nir.read`` gives back)."""
-
-
     net, decision = controller.network, controller.decision
     c = net.config
-    lif = c.lif_params()
     ns, na, N = net.ns, net.na, net.n_neurons
     A = int(controller.n_networks)
     axes = AXIS_NAMES[:A] if A <= len(AXIS_NAMES) else tuple(str(k) for k in range(A))
@@ -277,7 +274,6 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
     rows = plate * A + np.arange(A)
     visits = net.visits.detach().cpu().numpy()[rows]
     horizon = net.horizon
-    other = EULER if integration == EXACT else EXACT
     run_meta = {str(k): v for k, v in run.items() if v is not None}
     return {
         "format": EXPORT_FORMAT,
@@ -318,100 +314,110 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
             "count_window_steps": c.count_window_steps, "horizon_steps": horizon,
         },
         "config": {k: v for k, v in _fields(c).items() if k not in RUN_ONLY_FIELDS},
-        "not_expressed": {
-            "membrane_floor": {
-                "value": float(lif.v_floor),
-                "snnctl": "after each step every membrane is clamped to >= v_floor (-inf: none)",
-                "treat": "clamp every membrane to >= value after each step (after the reset; "
-                         "in the reader's own membrane units if it rescales them, e.g. "
-                         "snnTorch divides the threshold by r dt_s / tau); without the floor "
-                         "a tonically inhibited neuron (Th under GPi) drifts below it and is "
-                         "released late or never: decisions change",
-            },
-            "synaptic_delay": {
-                "value": 1,
-                "snnctl": "a spike of step t reaches its targets on step t + 1, on every "
-                          "projection",
-                "treat": "run the recurrent edge bdm -> synapses -> bdm on the previous "
-                         "step's spikes, as discrete-time readers do (nirtorch, snnTorch's "
-                         "RLeaky); a continuous-time reader puts a delay of dt_s on it (the "
-                         "graph has no Delay node: nirtorch-based readers would then delay "
-                         "twice)",
-            },
-            "integration": {
-                "scheme": integration,
-                "decay": float(lif.decay), "gain": float(lif.gain),
-                "snnctl": "each step v' = ((v - v_leak) * decay + v_leak) + I * gain (I: the "
-                          "step's current, held over the step), then the spike test v' > "
-                          "v_threshold and the reset",
-                "treat": f"the bdm node's tau is the one for which {integration} integration "
-                         f"at dt_s gives exactly this step ({EXACT}: decay = exp(-dt_s/tau), "
-                         f"gain = r (1 - decay); {EULER}: decay = 1 - dt_s/tau, gain = r dt_s /"
-                         f" tau); a reader integrating by {other} approximates it (export "
-                         f"again with --integration {other}), or use decay and gain directly",
-            },
-            "current_precision": {
-                "dtype": c.dtype,
-                "snnctl": "a neuron's current (bias + input + synaptic sum) is summed in "
-                          "float64 and rounded once to dtype",
-                "treat": "a float32 sum may differ in the last bit: only a membrane within "
-                         "rounding of the threshold can spike differently",
-            },
-            "decision_start": {
-                "snnctl": "each decision starts from rest: every membrane 0, no spike in "
-                          "flight; the input is held for every step of the decision",
-                "treat": "reset the network state before each decision",
-            },
-            "first_spike_readout": {
-                "snnctl": "the action is the PM neuron of the first step with any PM spike; "
-                          f"then feedback_steps={c.feedback_steps} more steps run (they only "
-                          f"matter for learning); readout={c.readout!r}",
-                "treat": "run the graph from rest with the state's input and take the output "
-                         "index of the first step with a spike (count readout: the most "
-                         "spikes over count_window_steps)",
-            },
-            "tie_break": {
-                "snnctl": "several PM neurons spiking on the first step: the candidate with "
-                          "the largest value of the network's seeded tie-break stream (a "
-                          "fixed table of normals, not in the graph); with the noise off a "
-                          "tie happens where a state's actions have equal weights",
-                "treat": "choose among the tied actions yourself (e.g. uniformly at random)",
-            },
-            "silent_fallback": {
-                "value": int(horizon),
-                "snnctl": "no PM spike within max_steps: a random action (seeded)",
-                "treat": "stop after horizon_steps and choose an action at random",
-            },
-            "exploration_noise": {
-                "explore_std": float(c.explore_std),
-                "explore_half_visits": float(c.explore_half_visits),
-                "visits": visits,
-                "snnctl": "while learning, a Gaussian current of std explore_std / sqrt(1 + "
-                          "visits[s] / explore_half_visits) into each StrD1 (s, a) neuron of "
-                          "the current state s, every step (visits: per axis and state)",
-                "treat": "leave it out to run the learned policy (evaluation: noise off, as "
-                         "exported); add it as an input current to keep exploring",
-            },
-            "plasticity": {
-                "rule": c.rule,
-                "snnctl": "R-STDP changes the DLPFC -> StrD1 / StrD2 weights after each "
-                          "decision from the reward",
-                "treat": "the exported weights are fixed: the graph runs the policy as "
-                         "learned, it does not learn",
-            },
-            "state_encoder": {
-                "snnctl": "the task turns each axis' error e = position - target and velocity "
-                          "v (predicted over the command delay when task.decision."
-                          "predict_delay) into a state: task.decision holds its thresholds "
-                          "(snnctl.physics.decision.discretise)",
-                "treat": "compute the state outside the graph and feed its one-hot vector",
-            },
-            "action_decoder": {
-                "snnctl": "the action a in state s tilts the axis by task.tilt_rad[s, a], as a "
-                          "fraction of max_tilt_rad; held for task.decision.hold_steps control "
-                          "steps",
-                "treat": "map the output index to the tilt outside the graph",
-            },
+        "not_expressed": not_expressed(c, integration, horizon, visits),
+    }
+
+
+def not_expressed(config: Any, integration: str, horizon: int, visits: np.ndarray
+                  ) -> dict[str, Any]:
+    """What the exported graph cannot express, per behaviour: what snnctl does and how a
+    reader should treat it (the metadata's ``not_expressed``)."""
+    c = config
+    lif = c.lif_params()
+    other = EULER if integration == EXACT else EXACT
+    return {
+        "membrane_floor": {
+            "value": float(lif.v_floor),
+            "snnctl": "after each step every membrane is clamped to >= v_floor (-inf: none)",
+            "treat": "clamp every membrane to >= value after each step (after the reset; "
+                     "in the reader's own membrane units if it rescales them, e.g. "
+                     "snnTorch divides the threshold by r dt_s / tau); without the floor "
+                     "a tonically inhibited neuron (Th under GPi) drifts below it and is "
+                     "released late or never: decisions change",
+        },
+        "synaptic_delay": {
+            "value": 1,
+            "snnctl": "a spike of step t reaches its targets on step t + 1, on every "
+                      "projection",
+            "treat": "run the recurrent edge bdm -> synapses -> bdm on the previous "
+                     "step's spikes, as discrete-time readers do (nirtorch, snnTorch's "
+                     "RLeaky); a continuous-time reader puts a delay of dt_s on it (the "
+                     "graph has no Delay node: nirtorch-based readers would then delay "
+                     "twice)",
+        },
+        "integration": {
+            "scheme": integration,
+            "decay": float(lif.decay), "gain": float(lif.gain),
+            "snnctl": "each step v' = ((v - v_leak) * decay + v_leak) + I * gain (I: the "
+                      "step's current, held over the step), then the spike test v' > "
+                      "v_threshold and the reset",
+            "treat": f"the bdm node's tau is the one for which {integration} integration "
+                     f"at dt_s gives exactly this step ({EXACT}: decay = exp(-dt_s/tau), "
+                     f"gain = r (1 - decay); {EULER}: decay = 1 - dt_s/tau, gain = r dt_s /"
+                     f" tau); a reader integrating by {other} approximates it (export "
+                     f"again with --integration {other}), or use decay and gain directly",
+        },
+        "current_precision": {
+            "dtype": c.dtype,
+            "snnctl": "a neuron's current (bias + input + synaptic sum) is summed in "
+                      "float64 and rounded once to dtype",
+            "treat": "a float32 sum may differ in the last bit: only a membrane within "
+                     "rounding of the threshold can spike differently",
+        },
+        "decision_start": {
+            "snnctl": "each decision starts from rest: every membrane 0, no spike in "
+                      "flight; the input is held for every step of the decision",
+            "treat": "reset the network state before each decision",
+        },
+        "first_spike_readout": {
+            "snnctl": "the action is the PM neuron of the first step with any PM spike; "
+                      f"then feedback_steps={c.feedback_steps} more steps run (they only "
+                      f"matter for learning); readout={c.readout!r}",
+            "treat": "run the graph from rest with the state's input and take the output "
+                     "index of the first step with a spike (count readout: the most "
+                     "spikes over count_window_steps)",
+        },
+        "tie_break": {
+            "snnctl": "several PM neurons spiking on the first step: the candidate with "
+                      "the largest value of the network's seeded tie-break stream (a "
+                      "fixed table of normals, not in the graph); with the noise off a "
+                      "tie happens where a state's actions have equal weights",
+            "treat": "choose among the tied actions yourself (e.g. uniformly at random)",
+        },
+        "silent_fallback": {
+            "value": int(horizon),
+            "snnctl": "no PM spike within max_steps: a random action (seeded)",
+            "treat": "stop after horizon_steps and choose an action at random",
+        },
+        "exploration_noise": {
+            "explore_std": float(c.explore_std),
+            "explore_half_visits": float(c.explore_half_visits),
+            "visits": visits,
+            "snnctl": "while learning, a Gaussian current of std explore_std / sqrt(1 + "
+                      "visits[s] / explore_half_visits) into each StrD1 (s, a) neuron of "
+                      "the current state s, every step (visits: per axis and state)",
+            "treat": "leave it out to run the learned policy (evaluation: noise off, as "
+                     "exported); add it as an input current to keep exploring",
+        },
+        "plasticity": {
+            "rule": c.rule,
+            "snnctl": "R-STDP changes the DLPFC -> StrD1 / StrD2 weights after each "
+                      "decision from the reward",
+            "treat": "the exported weights are fixed: the graph runs the policy as "
+                     "learned, it does not learn",
+        },
+        "state_encoder": {
+            "snnctl": "the task turns each axis' error e = position - target and velocity "
+                      "v (predicted over the command delay when task.decision."
+                      "predict_delay) into a state: task.decision holds its thresholds "
+                      "(snnctl.physics.decision.discretise)",
+            "treat": "compute the state outside the graph and feed its one-hot vector",
+        },
+        "action_decoder": {
+            "snnctl": "the action a in state s tilts the axis by task.tilt_rad[s, a], as a "
+                      "fraction of max_tilt_rad; held for task.decision.hold_steps control "
+                      "steps",
+            "treat": "map the output index to the tilt outside the graph",
         },
     }
 
