@@ -7,14 +7,17 @@ Both are frozen dataclasses of simple field types so that a Hydra layer can map
 Calibration model (per axis k in x, y)::
 
     position_m[k] = touch_sign[k] * (raw[k] - touch_centre[k]) * touch_m_per_unit[k]
-    raw_tilt[k]   = tilt_sign[k] * tilt_rad[k] + tilt_trim_rad[k]       (then clipped)
+    raw_tilt[k]   = tilt_sign[k] * tilt_rad[k] / tilt_gain[k] + tilt_trim_rad[k]  (then clipped)
 
 ``raw`` are the integers of a POS line (micrometres for the emulator; a rig's firmware may
 send raw touch-controller counts). The tilt the host sends on the wire is always clipped to
 ``[-limit, +limit]`` with ``limit = min(SerialConfig.max_tilt_rad, servo_limit_rad[k])``,
 after sign and trim, so no command outside the configured limits ever leaves the host.
 
-How to calibrate a rig (write the numbers into a new preset):
+``SerialConfig.rig`` names a preset of :data:`RIG_PRESETS` or a rig calibration file (YAML
+with :class:`RigCalibration`'s fields, as ``snnctl-calibrate`` writes it:
+:func:`load_rig_file`). How to calibrate a rig by hand (``snnctl-calibrate`` measures all of
+it, :mod:`snnctl.hardware.calibrate`):
 
 1. ``touch_centre``: place the ball on the plate's mechanical centre; read the raw x, y.
 2. ``touch_m_per_unit``: roll the ball to two marks a known distance apart along each axis;
@@ -23,7 +26,9 @@ How to calibrate a rig (write the numbers into a new preset):
    else -1.
 4. ``tilt_sign``: send a small positive tilt on x; +1 if the ball accelerates toward +x.
 5. ``tilt_trim_rad``: the wire tilt at which a ball at rest on the centre does not roll.
-6. ``servo_limit_rad``: the largest tilt the mechanics allow without binding, per axis.
+6. ``tilt_gain``: plate tilt per wire tilt (1 when the firmware's servo and linkage constants
+   are right): the ball's acceleration per wire tilt divided by g / (1 + kappa).
+7. ``servo_limit_rad``: the largest tilt the mechanics allow without binding, per axis.
 """
 
 from __future__ import annotations
@@ -31,10 +36,13 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 
+from snnctl.common.io import CheckpointError, atomic_write_text, read_user_file
 from snnctl.protocol import URAD_PER_RAD
 
 TIMINGS = ("lockstep", "streaming")
@@ -69,14 +77,21 @@ class RigCalibration:
     tilt_trim_rad: Pair = (0.0, 0.0)
     """Wire tilt that levels the plate (added after the sign)."""
     servo_limit_rad: Pair = (0.10, 0.10)
-    """Largest |tilt| the mechanics allow, per axis."""
+    """Largest |wire tilt| the mechanics allow, per axis."""
+    tilt_gain: Pair = (1.0, 1.0)
+    """Plate tilt per wire tilt, per axis (1: the firmware's servo gain and linkage ratio are
+    right; the host divides the tilt it wants by this)."""
 
     def __post_init__(self) -> None:
         for f in ("touch_m_per_unit", "touch_centre", "touch_sign", "tilt_sign",
-                  "tilt_trim_rad", "servo_limit_rad"):
+                  "tilt_trim_rad", "servo_limit_rad", "tilt_gain"):
             object.__setattr__(self, f, _pair(f, getattr(self, f)))
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"name={self.name!r} must be a non-empty string")
         if not all(v > 0 for v in self.touch_m_per_unit):
             raise ValueError(f"touch_m_per_unit={self.touch_m_per_unit!r} must be > 0")
+        if not all(v > 0 for v in self.tilt_gain):
+            raise ValueError(f"tilt_gain={self.tilt_gain!r} must be > 0")
         if not all(v > 0 for v in self.servo_limit_rad):
             raise ValueError(f"servo_limit_rad={self.servo_limit_rad!r} must be > 0")
         for f in ("touch_sign", "tilt_sign"):
@@ -109,13 +124,65 @@ class RigCalibration:
         for k, t in enumerate(np.asarray(tilt_rad, dtype=np.float64).reshape(2).tolist()):
             lim = min(host, self.servo_limit_rad[k])
             t = t if math.isfinite(t) else 0.0
-            w = self.tilt_sign[k] * min(max(t, -lim), lim) + self.tilt_trim_rad[k]
+            gain = self.tilt_gain[k]
+            w = self.tilt_sign[k] * min(max(t, -lim), lim) / gain + self.tilt_trim_rad[k]
             w = min(max(w, -lim), lim)
             # Round toward zero so that rounding can never leave the limit.
             wire_urad[k] = math.trunc(w * URAD_PER_RAD)
             applied[k] = self.tilt_sign[k] * (wire_urad[k] / URAD_PER_RAD
-                                              - self.tilt_trim_rad[k])
+                                              - self.tilt_trim_rad[k]) * gain
         return wire_urad, applied
+
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as plain data (pairs as lists): what a rig file holds."""
+        return {f.name: (list(v) if isinstance(v, tuple) else v)
+                for f in dataclasses.fields(self) for v in (getattr(self, f.name),)}
+
+
+RIG_FILE_SUFFIXES = (".yaml", ".yml")
+"""A ``SerialConfig.rig`` ending so is a rig calibration file, not a preset name."""
+MAX_RIG_FILE_BYTES = 1 << 20
+"""A rig calibration file is read only up to this size (a few hundred bytes are written)."""
+
+
+def is_rig_file(rig: str) -> bool:
+    """``rig`` names a rig calibration file (a path ending in ``.yaml`` / ``.yml``)."""
+    return isinstance(rig, str) and rig.lower().endswith(RIG_FILE_SUFFIXES)
+
+
+def load_rig_file(path: str | Path) -> RigCalibration:
+    """The :class:`RigCalibration` of a rig calibration file (YAML mapping of its fields, as
+    ``snnctl-calibrate`` writes it); ``ValueError`` naming the file and what is wrong."""
+    try:
+        data = yaml.safe_load(read_user_file(path, MAX_RIG_FILE_BYTES).decode("utf-8"))
+    except CheckpointError as err:            # (read_user_file's: missing, empty, a folder)
+        raise ValueError(f"rig file {str(path)!r}: {err.problem}") from None
+    except (OSError, ValueError, yaml.YAMLError) as err:
+        raise ValueError(f"rig file {str(path)!r} cannot be read: "
+                         f"{' '.join(str(err).split())}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"rig file {str(path)!r} must be a mapping of RigCalibration fields, "
+                         f"not {type(data).__name__}")
+    fields = [f.name for f in dataclasses.fields(RigCalibration)]
+    unknown = sorted(str(k) for k in data if k not in fields)
+    if unknown:
+        raise ValueError(f"rig file {str(path)!r}: {unknown} are not RigCalibration fields; "
+                         f"allowed: {fields}")
+    try:
+        values: dict[str, Any] = {str(k): tuple(v) if isinstance(v, list) else v
+                                  for k, v in data.items()}
+        return RigCalibration(**values)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"rig file {str(path)!r}: {err}") from None
+
+
+def write_rig_file(path: str | Path, calibration: RigCalibration, comment: str = "") -> Path:
+    """Write ``calibration`` as a rig calibration file (YAML, atomically), ``comment`` lines
+    first (as ``#`` comments)."""
+    head = "".join(f"# {line}\n" if line else "#\n" for line in comment.splitlines())
+    return atomic_write_text(path, head + yaml.safe_dump(calibration.to_dict(), sort_keys=False,
+                                                        default_flow_style=None))
 
 
 RIG_PRESETS: dict[str, RigCalibration] = {
@@ -198,7 +265,8 @@ class SerialConfig:
     max_tilt_rad: float = 0.10
     """Host tilt limit per axis; the wire tilt never exceeds min(this, rig servo limit)."""
     rig: str = "emulator"
-    """Calibration preset, a key of :data:`RIG_PRESETS`."""
+    """The rig's calibration: a preset, a key of :data:`RIG_PRESETS`, or the path of a rig
+    calibration file (``.yaml``, as ``snnctl-calibrate`` writes it: :func:`load_rig_file`)."""
     max_episode_steps: int = 5000
     """Episode length in control periods (truncation)."""
     record_path: str = ""
@@ -229,8 +297,11 @@ class SerialConfig:
         if not isinstance(self.max_episode_steps, int) or self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps={self.max_episode_steps!r} must be an "
                              "integer >= 1")
-        if self.rig not in RIG_PRESETS:
-            raise ValueError(f"rig={self.rig!r} is unknown; allowed: {sorted(RIG_PRESETS)}")
+        if is_rig_file(self.rig):
+            load_rig_file(self.rig)       # (read again by :attr:`calibration`; checked now)
+        elif self.rig not in RIG_PRESETS:
+            raise ValueError(f"rig={self.rig!r} is unknown; allowed: {sorted(RIG_PRESETS)} "
+                             "or a rig calibration file (.yaml, written by snnctl-calibrate)")
 
     def _check_resend_pacing(self) -> None:
         """The RTO's bounds and constants fit together (each is already a finite number > 0)."""
@@ -257,8 +328,8 @@ class SerialConfig:
 
     @property
     def calibration(self) -> RigCalibration:
-        """The rig preset named by :attr:`rig`."""
-        return RIG_PRESETS[self.rig]
+        """The rig calibration :attr:`rig` names (a preset, or read from its file)."""
+        return load_rig_file(self.rig) if is_rig_file(self.rig) else RIG_PRESETS[self.rig]
 
     def replace(self, **changes: Any) -> SerialConfig:
         return dataclasses.replace(self, **changes)

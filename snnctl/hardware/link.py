@@ -18,6 +18,7 @@ import serial
 
 from snnctl import protocol as pr
 from snnctl.hardware.config import SerialConfig
+from snnctl.hardware.urlhandlers import HANDLER_PACKAGE
 
 log = logging.getLogger("snnctl.hardware.serial_env")
 
@@ -144,7 +145,18 @@ class ResendTimer:
         return min(self.rto_s * factor, cfg.rto_max_s)
 
 
+def register_url_handlers() -> None:
+    """Make pyserial find snnctl's own URL handlers (``hil://``,
+    :mod:`snnctl.hardware.urlhandlers`): append their package to
+    ``serial.protocol_handler_packages`` (once)."""
+    if HANDLER_PACKAGE not in serial.protocol_handler_packages:
+        serial.protocol_handler_packages.append(HANDLER_PACKAGE)
+
+
 def _open_port(config: SerialConfig):
+    """Open ``config.url`` (snnctl's URL handlers registered first); :class:`PortOpenError`
+    when it cannot be opened (a ``hil://`` port whose ELF or harness is missing among them)."""
+    register_url_handlers()
     try:
         port = serial.serial_for_url(config.url, baudrate=config.baudrate,
                                      timeout=config.read_timeout_s,
@@ -152,6 +164,19 @@ def _open_port(config: SerialConfig):
     except (serial.SerialException, OSError, ValueError) as err:
         raise PortOpenError(config.url, f"cannot open: {err}") from err
     return port
+
+
+def port_time(port: Any, clock: Callable[[], float] | None = None,
+              sleep: Callable[[float], None] | None = None
+              ) -> tuple[Callable[[], float], Callable[[float], None]]:
+    """The clock (monotonic s) and the sleep a link over ``port`` uses: those given, else the
+    port's own ``clock`` / ``sleep`` when it offers them (a co-simulated port such as
+    ``hil://`` keeps simulated time, so that every deadline of the link is simulated time and
+    a run is a function of its seed), else :func:`time.monotonic` / :func:`time.sleep`."""
+    clock = clock if clock is not None else getattr(port, "clock", None)
+    sleep = sleep if sleep is not None else getattr(port, "sleep", None)
+    return (clock if callable(clock) else time.monotonic,
+            sleep if callable(sleep) else time.sleep)
 
 
 class PlateLink:

@@ -53,7 +53,6 @@ before it opens the port, so that they never fall between two CMDs.
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable, Sequence
 from typing import Any, Literal, overload
 
@@ -79,6 +78,7 @@ from snnctl.hardware.link import (
     PortOpenError,
     SerialLinkError,
     _open_port,
+    port_time,
 )
 from snnctl.physics import decision as dp
 from snnctl.physics.batch import OBS_POS_BOUND_FACTOR, OBS_VEL_BOUND_M_S, spaces_of
@@ -108,9 +108,12 @@ class SerialPlateEnv(gym.Env):
         decision: the decision problem (regions and rewards).
         port: an already open pyserial-like port (tests); default: ``serial_for_url(url)``
             opened at the first :meth:`reset`.
-        clock: monotonic clock in s for the link's timeouts (default :func:`time.monotonic`;
-            tests pass a fake one together with a fake ``port``).
-        sleep: how the link sleeps, s (default :func:`time.sleep`; a fake clock's own).
+        clock: monotonic clock in s for the link's timeouts. Default: the port's own
+            ``clock`` when it offers one (a co-simulated port such as ``hil://``, whose time
+            is simulated: the run is then a function of the seed), else
+            :func:`time.monotonic`; tests pass a fake one together with a fake ``port``.
+        sleep: how the link sleeps, s. Default: the port's ``sleep`` when it offers one,
+            else :func:`time.sleep`; a fake clock's own.
         **kwargs: ``PlantParams`` / ``DecisionParams`` fields, as for ``BallOnPlateEnv``.
 
     Ending a run: :meth:`level` sends LEVEL (unless LEVEL was the last line sent) and
@@ -144,8 +147,8 @@ class SerialPlateEnv(gym.Env):
     def __init__(self, config: SerialConfig | None = None,
                  params: PlantParams | None = None,
                  decision: dp.DecisionParams | None = None, port: Any = None,
-                 clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep, **kwargs: Any):
+                 clock: Callable[[], float] | None = None,
+                 sleep: Callable[[float], None] | None = None, **kwargs: Any):
         config = SerialConfig() if config is None else config
         self.config = config
         self.params, self.decision = make_params(kwargs, params, decision)
@@ -232,7 +235,8 @@ class SerialPlateEnv(gym.Env):
             return self.link
         self.warm_up()
         port = self._given_port if self._given_port is not None else _open_port(self.config)
-        self.link = PlateLink(port, self.config.url, self.config, self._clock, self._sleep)
+        clock, sleep = port_time(port, self._clock, self._sleep)
+        self.link = PlateLink(port, self.config.url, self.config, clock, sleep)
         try:
             reset_input = getattr(port, "reset_input_buffer", None)
             if reset_input is not None:
