@@ -14,7 +14,11 @@
  * that a build may want to change is guarded by #ifndef: `make -C firmware` builds the timing
  * variants with -D overrides.
  *
- * How to calibrate a real rig (write the numbers here, rebuild, upload):
+ * Calibrating a rig: `snnctl-calibrate --url /dev/ttyACM0 --out DIR --header
+ * firmware/snnctl_plate/plate_config.h` measures the screen, the servos' direction, gain and
+ * trim, the command delay and the servo lag, and writes a host-side rig calibration (no
+ * rebuild needed); it also prints the values of the constants below that make this firmware's
+ * own calibration right. By hand (write the numbers here, rebuild, upload):
  *   1. SCREEN_*_ADC_AT_*_EDGE: put the ball on each edge of the active area; read the raw ADC
  *      average (a debug build, or the HIL harness for the simulated screen).
  *   2. SCREEN_*_SIGN: +1 if the raw reading grows toward the plate's +x (+y), else -1.

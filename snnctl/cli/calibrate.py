@@ -51,6 +51,9 @@ NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}\Z")
 EXIT_USAGE = 2
 EXIT_FAILED = 1
 CALIBRATION_FILE = "calibration.json"
+HELLO_TIMEOUT_S = 3.0
+"""The HELLO handshake waits this long (an Uno resets when its port opens; its bootloader
+runs 1-2 s before the sketch answers); also written into the serial config."""
 PERSON_MOVED_M = 0.003
 """With a person's hand, a roll's fit starts once the ball has moved 3 mm (a finger lifted
 late holds it still meanwhile)."""
@@ -155,7 +158,7 @@ def write_configs(out: Path, name: str, url: str, timing: str, baudrate: int, ri
     serial.parent.mkdir(parents=True, exist_ok=True)
     lines = ["defaults:", "  - /schema/serial/default@_here_", "  - _self_",
              f"url: {url!r}", f"timing: {timing}", f"baudrate: {baudrate}",
-             f"rig: {str(rig_file)!r}"]
+             f"hello_timeout_s: {HELLO_TIMEOUT_S}", f"rig: {str(rig_file)!r}"]
     atomic_write_text(serial, head + "\n".join(lines) + "\n")
     return plant, serial
 
@@ -176,7 +179,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not 0 < args.servo_limit_rad <= 1:
             raise ValueError(f"--servo-limit-rad {args.servo_limit_rad} must be in (0, 1] rad")
         header = read_header(args.header) if args.header else None
-        config = SerialConfig(url=args.url, timing=args.timing, baudrate=args.baudrate)
+        config = SerialConfig(url=args.url, timing=args.timing, baudrate=args.baudrate,
+                              hello_timeout_s=HELLO_TIMEOUT_S)
         out = Path(args.out)
         port = _open_port(config)           # PortOpenError (a ValueError): exit 2
     except ValueError as exc:

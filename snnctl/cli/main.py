@@ -25,6 +25,7 @@ OTHER_SCRIPTS = (
     ("snnctl-compare", "a report (tables, CIs, figures) over run folders and sweeps"),
     ("snnctl-emulator", "a simulated plate on a pseudo-terminal, for mode=serial"),
     ("snnctl-sim2real", "carry a trained BDM-SNN to a plate: calibrate, then control"),
+    ("snnctl-calibrate", "calibrate a real plate: touch screen, servos, delay and lag"),
     ("snnctl-export", "a trained BDM-SNN as a NIR graph"),
     ("snnctl-migrate-checkpoint", "convert a checkpoint of snnctl's first format"),
 )
