@@ -328,6 +328,15 @@ class PPOController:
         """How the model was trained: ``env_steps`` (all plates) and ``wall_s``, from
         snnctl's record in the model file (None: not recorded)."""
 
+    def macs_per_decision(self) -> int:
+        """Multiply-accumulates of one decision (one plate, every axis): the policy network's
+        linear layers and its action layer, ``in_features * out_features`` each (the
+        deterministic action needs no value network)."""
+        policy = self.model.policy
+        layers = [*policy.mlp_extractor.policy_net.modules(), policy.action_net]
+        return int(sum(m.in_features * m.out_features for m in layers
+                       if isinstance(m, torch.nn.Linear)))
+
     @classmethod
     def load(cls, path: Path, config: PPOConfig | None = None,
              plant: PlantParams | None = None,

@@ -24,7 +24,7 @@ import hashlib
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar, cast
 
 from snnctl.baselines.ppo_config import MODEL_FILE
 from snnctl.common import cache_entries
@@ -142,10 +142,12 @@ class PPOKind(ControllerKind):
 
     def meta(self, controller: Controller) -> dict[str, Any]:
         """The training its model had (its own record: env steps, wall time; None: a model
-        without snnctl's record)."""
-        training = getattr(controller, "training", None) or {}
+        without snnctl's record) and the multiply-accumulates of one decision."""
+        ppo = cast("PPOController", controller)
+        training = ppo.training or {}
         return {"train_env_steps": training.get("env_steps"),
-                "train_wall_s": training.get("wall_s")}
+                "train_wall_s": training.get("wall_s"),
+                "macs_per_decision": ppo.macs_per_decision()}
 
     def training_key(self, spec: RunSpec, seed: int, budgets: tuple[int, ...]) -> tuple:
         return (self.name, spec.plant, spec.task, self._config(spec, seed, budgets), budgets)

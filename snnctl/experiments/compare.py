@@ -89,8 +89,12 @@ CONFIDENCE = 0.95
 EXPERIMENT_COMPARISON = "comparison"
 """``experiment`` of the comparison's rows of ``summary.csv`` (the curves' rows:
 ``learning_curve``)."""
-NO_VERDICT = TRAINING_KEYS
-"""Tabulated keys that get no verdict (they describe the rows, they do not score them)."""
+COST_KEYS = ("synops_per_decision", "macs_per_decision")
+"""A decision's work, in each kind's own measure: a spiking network's synaptic operations
+(spikes times fan-out), an artificial network's multiply-accumulates."""
+NO_VERDICT = TRAINING_KEYS + COST_KEYS
+"""Tabulated keys that get no verdict (they describe the rows, or measure their cost in units
+that differ between rows)."""
 MM = 1000.0
 """Millimetres per metre."""
 MAX_LISTED = 20
@@ -101,7 +105,9 @@ MAIN_COLUMNS = (
     ("rms_radial_error_m", "RMS radial (mm)", MM), ("hf_power_ratio_x", "HF ratio x", 1.0),
     ("hf_power_ratio_y", "HF ratio y", 1.0), ("spectral_decay_x_db_dec", "decay x (dB/dec)", 1.0),
     ("time_in_target_frac", "in target", 1.0), ("time_to_target_s", "time to target (s)", 1.0),
-    ("failures", "falls per run", 1.0), ("decision_us_p50", "decision p50 (µs)", 1.0))
+    ("failures", "falls per run", 1.0), ("decision_us_p50", "decision p50 (µs)", 1.0),
+    ("synops_per_decision", "synaptic ops / decision", 1.0),
+    ("macs_per_decision", "MACs / decision", 1.0))
 """The main table of ``summary.md``: (metric, heading, scale)."""
 
 
