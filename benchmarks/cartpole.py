@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from snnctl.common.io import atomic_write_json
-from snnctl.runfiles import CARTPOLE_METRIC_KEYS, METRICS_FILE, read_metrics_json
+from snnctl.plants.cartpole import METRIC_KEYS as CARTPOLE_METRIC_KEYS
+from snnctl.runfiles import METRICS_FILE, read_metrics_json
 
 
 def seed_range(text: str) -> list[int]:

@@ -50,6 +50,7 @@ from dataclasses import dataclass, fields, replace
 import gymnasium as gym
 import numpy as np
 
+from snnctl.envs.cartpole import CartPoleEnvParams
 from snnctl.tasks.cartpole import CartPoleParams, boxes, solved_at_episode
 
 ACTORS = ("signed", "per_action")
@@ -94,7 +95,7 @@ def run_seed(seed: int, p: ASEParams, episodes: int, task: CartPoleParams) -> in
     """Learn online from fresh weights (0; ``per_action``: init * clip) for up to ``episodes``
     episodes; the episode at which the env counts as solved (``solved_at_episode``), or
     None."""
-    env = gym.make(task.env_id)
+    env = gym.make(CartPoleEnvParams().env_id)
     rng = np.random.default_rng(seed)
     n = task.n_states
     per_action = p.actor == "per_action"

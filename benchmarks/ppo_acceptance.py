@@ -65,7 +65,8 @@ def rollout_in_target(controller, plant: PlantParams, decision: DecisionParams,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from snnctl.baselines.ppo import MODEL_FILENAME, PPOConfig, PPOController, train_ppo
+    from snnctl.baselines.ppo import PPOConfig, PPOController, train_ppo
+    from snnctl.baselines.ppo_config import MODEL_FILE
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--run-dir", type=Path, default=Path("runs/ppo_acceptance"))
@@ -89,11 +90,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         train_s = time.perf_counter() - t0
         print(f"trained {config.total_timesteps} steps in {train_s:.1f} s "
               f"({config.total_timesteps / train_s:.0f} steps/s); model "
-              f"{args.run_dir / MODEL_FILENAME}")
+              f"{args.run_dir / MODEL_FILE}")
         curve = controller.training_curve
         for ts, err_mm, frac in curve[::max(1, len(curve) // 10)]:
             print(f"  train t={ts:8d}  pos_error={err_mm:6.2f} mm  in_target={frac:.3f}")
-        controller = PPOController.load(args.run_dir / MODEL_FILENAME)
+        controller = PPOController.load(args.run_dir / MODEL_FILE)
     else:
         controller = PPOController.load(args.load, config=config)  # config: an older zip
     seeds = list(range(SEED_BASE, SEED_BASE + N_SEEDS))
