@@ -68,3 +68,14 @@ def register_kind(name, build, base=ControllerKind, **attributes):
                                           "build": lambda self, spec, run_dir: build(spec)})
     CONTROLLERS.unregister(name)
     CONTROLLERS.register(name, kind())
+
+
+class Payload:
+    """Unpickling this creates the file ``path``: what a crafted checkpoint or model could do
+    (the safety tests check that nothing snnctl reads ever builds one)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import Payload
 
 from snnctl.baselines.ppo_config import MODEL_FILE
 from snnctl.baselines.ppo_kind import ppo_cache_path
@@ -49,16 +50,6 @@ METRICS = MetricsParams(nperseg=64)
 STEPS = 300
 """Steps of the fixture runs (the evaluation window, 150 steps, holds a 64-sample segment)."""
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "PYTHONUNBUFFERED": "1"}
-
-
-class Payload:
-    """Unpickling this creates the file ``path`` — what a crafted checkpoint could do."""
-
-    def __init__(self, path: Path):
-        self.path = str(path)
-
-    def __reduce__(self):
-        return (open, (self.path, "w"))
 
 
 def spec(**changes) -> runner.RunSpec:

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import Payload
 
 from snnctl.baselines import ppo_config
 from snnctl.baselines.ppo_config import MODEL_FILE, PPOConfig
@@ -44,16 +45,6 @@ SMALL = PPOConfig(total_timesteps=128, n_envs=2, n_steps=64, batch_size=64, n_ep
 """A PPO config that trains in a second or two."""
 MIB = 1 << 20
 ENV = {**os.environ, "HYDRA_FULL_ERROR": "0", "PYTHONUNBUFFERED": "1"}
-
-
-class Payload:
-    """Unpickling this creates the file ``path``."""
-
-    def __init__(self, path: Path):
-        self.path = str(path)
-
-    def __reduce__(self):
-        return (open, (self.path, "w"))
 
 
 def run_spec(tmp_path: Path, **changes) -> runner.RunSpec:
