@@ -141,14 +141,13 @@ class PlateBatch:
                             started=np.empty(n, dtype=bool))
         meas, last_cmd = np.empty((n, 2)), np.empty((n, 2))
         for _ in range(2):  # a second time after a refill of exhausted noise buffers
-            code = run_kernel(kn.batch_serial, kn.batch_parallel, n, s.pos_m, s.vel_m_s,
-                              s.tilt_rad, s.cmd_queue_rad, s.t_s, s.vib_phase_rad, s.failed,
-                              cmd, act, nz._index, nz._kick, nz._meas, o.est, o.cmd_queue_rad,
-                              o.started, plant_constants(self.params),
-                              observer_constants(self.params), new.pos_m, new.vel_m_s,
-                              new.tilt_rad, new.cmd_queue_rad, new.applied_cmd_rad, new.t_s,
-                              new.failed, meas, obs.est, obs.cmd_queue_rad, obs.started,
-                              last_cmd)
+            # (the kernel never reads the state's applied command: new's array stands in)
+            code = run_kernel(kn.batch_serial, kn.batch_parallel, n,
+                              (*s[:4], new.applied_cmd_rad, *s[5:]), tuple(o),
+                              (nz._index, nz._kick, nz._meas),
+                              (cmd, act, plant_constants(self.params),
+                               observer_constants(self.params)),
+                              tuple(new), tuple(obs), (meas, last_cmd))
             if code != kn.NEEDS_REFILL:
                 break
             nz.refill_due(act)

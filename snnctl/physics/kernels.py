@@ -15,17 +15,21 @@ Plates are independent: every kernel loops over chunks of :data:`CHUNK_PLATES` p
 after the other or split over threads, with the same numbers. Within a chunk each phase (the
 ``*_rows`` functions) loops over the plates on C-contiguous arrays, batch first, axis (x, y)
 last, and calls pure functions of floats for the physics, sensor and observer
-(:func:`plate_period`, :func:`measure_axis`, :func:`observe_axis`): no array is handed to a
-function per plate, so numba keeps the state in registers and counts no references per
-plate (atomic counts that two threads would fight over). Parameters arrive as one read-only
-float64 vector, named by the ``PC_*`` (plant) and ``OC_*`` (observer) indices below (flags
-stored as 0.0 / 1.0), and become a tuple of floats once per call.
+(:func:`plate_period`, :func:`measure_axis`, :func:`observe_axis`, on the named tuples of
+floats :class:`Axis`, :class:`Servo`, :class:`Estimate`): no array is handed to a function
+per plate, so numba keeps the state in registers and counts no references per plate (atomic
+counts that two threads would fight over). The batch's arrays travel in named tuples
+(:class:`PlantArrays`, :class:`ObserverArrays`, :class:`NoiseArrays`, :class:`Inputs`,
+:class:`Readings`; grouped as a :class:`Period` read and an :class:`Outcome` written).
+Parameters arrive as one read-only float64 vector, named by the ``PC_*`` (plant) and ``OC_*``
+(observer) indices below (flags stored as 0.0 / 1.0), and become a tuple of floats once per
+call.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -161,24 +165,51 @@ def _drive(alpha: float, k) -> float:
     return alpha * k[PC_DRIVE_GAIN]
 
 
+class Axis(NamedTuple):
+    """One axis of one plate within a control period (floats: numba keeps them in registers)."""
+
+    x: float
+    """Ball position (m)."""
+    v: float
+    """Ball velocity (m/s)."""
+    tilt: float
+    """Servo angle (rad)."""
+    drive: float
+    """Velocity change per sub-step of the plate angle (m/s; :func:`_drive`)."""
+
+
+class Servo(NamedTuple):
+    """What one axis's servo does over a control period (constant within it)."""
+
+    goal: float
+    """The angle it moves to (rad): the applied command, or its angle inside the dead band."""
+    moving: bool
+    """The goal differs from the angle (else the angle, and so the drive, stay as they are)."""
+    offset: float
+    """Levelling offset of the axis (rad)."""
+    phase: float
+    """Vibration phase of the axis (rad)."""
+
+
 @njit
-def _axis_substep(i: int, x: float, v: float, tilt: float, goal: float, moving: bool,
-                  drive: float, offset: float, t0: float, phase: float, friction: float, k):
-    """Physics sub-step ``i`` of one axis: servo move, drive, viscous loss, centripetal term,
-    rolling resistance, position, wall. Returns (x, v, tilt, drive)."""
+def _axis_substep(i: int, t0: float, friction: float, axis: Axis, servo: Servo, k) -> Axis:
+    """Physics sub-step ``i`` of one axis of a period that started at ``t0`` s, with the speed
+    ``friction`` removed by rolling resistance (m/s): servo move, drive, viscous loss,
+    centripetal term, rolling resistance, position, wall."""
+    x, v, tilt, drive = axis
     step = 0.0
-    if moving:
-        step = _clip((goal - tilt) * k[PC_LAG], -k[PC_MAX_STEP], k[PC_MAX_STEP])
+    if servo.moving:
+        step = _clip((servo.goal - tilt) * k[PC_LAG], -k[PC_MAX_STEP], k[PC_MAX_STEP])
         tilt = tilt + step
     vib = k[PC_VIB_AMP] > 0.0
-    if moving or vib:
-        alpha = tilt + offset if k[PC_HAS_OFFSET] != 0.0 else tilt
+    if servo.moving or vib:
+        alpha = tilt + servo.offset if k[PC_HAS_OFFSET] != 0.0 else tilt
         if vib:
             t = t0 + (i + 1) * k[PC_DT]
-            alpha = alpha + k[PC_VIB_AMP] * math.sin(k[PC_VIB_W] * t + phase)
+            alpha = alpha + k[PC_VIB_AMP] * math.sin(k[PC_VIB_W] * t + servo.phase)
         drive = _drive(alpha, k)
     v = v * k[PC_VISCOUS] + drive
-    if moving and k[PC_NONLINEAR] != 0.0:  # (1+kappa) a += x * alpha_dot^2
+    if servo.moving and k[PC_NONLINEAR] != 0.0:  # (1+kappa) a += x * alpha_dot^2
         v = v + x * (step * step) * k[PC_CENTRIPETAL_GAIN]
     if friction > 0.0:  # removes up to `friction` of speed, never reverses the ball
         v = v - _clip(v, -friction, friction)
@@ -186,31 +217,34 @@ def _axis_substep(i: int, x: float, v: float, tilt: float, goal: float, moving: 
     if k[PC_WALLS] != 0.0 and abs(x) > k[PC_HALF_WIDTH]:
         x = math.copysign(k[PC_TWO_HALF_WIDTH] - abs(x), x)
         v = k[PC_NEG_RESTITUTION] * v
-    return x, v, tilt, drive
+    return Axis(x, v, tilt, drive)
 
 
 @njit
-def plate_period(k, x: float, y: float, vx: float, vy: float, tx: float, ty: float,
-                 ux: float, uy: float, t0: float, px: float, py: float):
-    """One control period of one plate that has not failed: position (x, y) m, velocity
-    (vx, vy) m/s (the period's kick included), servo angle (tx, ty) rad, applied command
-    (ux, uy) rad, time t0 s, vibration phase (px, py) rad; ``k`` the plant tuple.
-    Returns (x, y, vx, vy, tx, ty) at the end of the period."""
+def _axis_start(k, a: int, x: float, v: float, tilt: float, cmd: float,
+                phase: float) -> tuple[Axis, Servo]:
+    """Axis ``a`` (0: x, 1: y) at the start of a period: position ``x`` m, velocity ``v`` m/s
+    (the period's kick included), servo angle ``tilt`` rad, applied command ``cmd`` rad,
+    vibration phase ``phase`` rad. While the angle is constant its drive is computed once."""
     # Servo goal: the applied command, unless within the dead band of the current angle.
-    gx = ux if abs(ux - tx) > k[PC_DEADBAND] else tx
-    gy = uy if abs(uy - ty) > k[PC_DEADBAND] else ty
-    mx, my = gx != tx, gy != ty
-    ox, oy = k[PC_OFFSET_X], k[PC_OFFSET_X + 1]
-    # While an axis's angle is constant over the period its drive is computed once.
-    dx = _drive(tx + ox if k[PC_HAS_OFFSET] != 0.0 else tx, k)
-    dy = _drive(ty + oy if k[PC_HAS_OFFSET] != 0.0 else ty, k)
+    goal = cmd if abs(cmd - tilt) > k[PC_DEADBAND] else tilt
+    offset = k[PC_OFFSET_X + a]
+    drive = _drive(tilt + offset if k[PC_HAS_OFFSET] != 0.0 else tilt, k)
+    return Axis(x, v, tilt, drive), Servo(goal, goal != tilt, offset, phase)
+
+
+@njit
+def plate_period(k, ax: Axis, sx: Servo, ay: Axis, sy: Servo, t0: float) -> tuple[Axis, Axis]:
+    """One control period of one plate that has not failed, from its axes ``ax``, ``ay`` and
+    their servos ``sx``, ``sy`` (:func:`_axis_start`) at time ``t0`` s; ``k`` the plant tuple.
+    Returns the two axes at the end of the period."""
     friction = k[PC_ROLLING]
     for i in range(int(k[PC_SUBSTEPS])):
         if k[PC_HAS_MAP] != 0.0:
-            friction = _map_friction(x, y, k)
-        x, vx, tx, dx = _axis_substep(i, x, vx, tx, gx, mx, dx, ox, t0, px, friction, k)
-        y, vy, ty, dy = _axis_substep(i, y, vy, ty, gy, my, dy, oy, t0, py, friction, k)
-    return x, y, vx, vy, tx, ty
+            friction = _map_friction(ax.x, ay.x, k)
+        ax = _axis_substep(i, t0, friction, ax, sx, k)
+        ay = _axis_substep(i, t0, friction, ay, sy, k)
+    return ax, ay
 
 
 @njit
@@ -224,23 +258,138 @@ def measure_axis(k, x: float, normal: float) -> float:
     return x
 
 
+class Estimate(NamedTuple):
+    """One axis's observer estimate (floats)."""
+
+    p: float
+    """Position (m)."""
+    v: float
+    """Velocity (m/s)."""
+    tilt: float
+    """Tilt (rad)."""
+
+
 @njit
-def observe_axis(o, started: bool, p: float, v: float, tilt: float, z: float,
-                 applied: float):
-    """Observer update of one axis's estimate (position m, velocity m/s, tilt rad) with the
-    measured position ``z`` and the command ``applied`` leaving the observer's delay line;
-    ``o`` the observer tuple. Returns the new (p, v, tilt)."""
+def observe_axis(o, started: bool, e: Estimate, z: float, applied: float) -> Estimate:
+    """Observer update of one axis's estimate ``e`` with the measured position ``z`` (m) and
+    the command ``applied`` (rad) leaving the observer's delay line; ``o`` the observer
+    tuple. Returns the new estimate."""
     if not started:  # the first measurement initialises the position
-        return z, 0.0, 0.0
+        return Estimate(z, 0.0, 0.0)
+    p, v, tilt = e
     if o[OC_KALMAN] != 0.0:  # predict with the model, correct with the measurement
         p_pred = p + o[OC_A01] * v + o[OC_A02] * tilt
         v_pred = v + o[OC_A12] * tilt
         a_pred = o[OC_A22] * tilt + o[OC_B2] * applied
         innov = z - p_pred
-        return (p_pred + o[OC_K0] * innov, v_pred + o[OC_K0 + 1] * innov,
-                a_pred + o[OC_K0 + 2] * innov)
+        return Estimate(p_pred + o[OC_K0] * innov, v_pred + o[OC_K0 + 1] * innov,
+                        a_pred + o[OC_K0 + 2] * innov)
     v_fd = (z - p) / o[OC_PERIOD]
-    return z, v + o[OC_LOWPASS_ALPHA] * (v_fd - v), applied
+    return Estimate(z, v + o[OC_LOWPASS_ALPHA] * (v_fd - v), applied)
+
+
+# --- the batch arrays, in named tuples -------------------------------------------------------
+class PlantArrays(NamedTuple):
+    """The plant state of B plates as the kernels read (and, as ``*_out``, write) it: the
+    arrays of a :class:`~snnctl.physics.plant.PlantState`, in its order (so ``tuple(state)``
+    is one), C-contiguous."""
+
+    pos_m: np.ndarray
+    """(B, 2) float64 ball position (m), axis (x, y) last."""
+    vel_m_s: np.ndarray
+    """(B, 2) float64 ball velocity (m/s)."""
+    tilt_rad: np.ndarray
+    """(B, 2) float64 servo angle (rad)."""
+    cmd_queue_rad: np.ndarray
+    """(B, delay, 2) float64 commands waiting in the servo's delay line (rad), oldest first."""
+    applied_cmd_rad: np.ndarray
+    """(B, 2) float64 the command the servo tracks this period (rad; written, never read)."""
+    t_s: np.ndarray
+    """(B,) float64 time since the episode start (s)."""
+    vib_phase_rad: np.ndarray
+    """(B, 2) float64 vibration phase (rad; read only: the next state shares it)."""
+    failed: np.ndarray
+    """(B,) bool: the ball has left the movement space."""
+
+
+class ObserverArrays(NamedTuple):
+    """The observer state of B plates: the arrays of an
+    :class:`~snnctl.physics.observer.ObserverState`, in its order."""
+
+    est: np.ndarray
+    """(B, 2, 3) float64 estimate per axis: position (m), velocity (m/s), tilt (rad)."""
+    cmd_queue_rad: np.ndarray
+    """(B, delay, 2) float64 commands sent but not yet applied (rad), oldest first."""
+    started: np.ndarray
+    """(B,) bool: a first measurement has been seen."""
+
+
+class NoiseArrays(NamedTuple):
+    """The noise buffers of B plates (:class:`~snnctl.physics.plant.NoiseStreams`)."""
+
+    entry: np.ndarray
+    """(B,) int64 the next entry of each plate's buffers (advanced by a draw)."""
+    kick: np.ndarray
+    """(B, block, 2) float64 velocity kicks (m/s)."""
+    meas: np.ndarray
+    """(B, block, 2) float64 standard normals of the sensor noise."""
+
+
+class Inputs(NamedTuple):
+    """A plate batch's inputs of one control period besides its state."""
+
+    cmd: np.ndarray
+    """(B, 2) float64 commanded tilt (rad), clipped to +-max_tilt here."""
+    active: np.ndarray
+    """(B,) bool the plates that draw noise (the others get zeros)."""
+    plant: np.ndarray
+    """(PC_SIZE,) float64 the plant vector (``PC_*``)."""
+    observer: np.ndarray
+    """(OC_SIZE,) float64 the observer vector (``OC_*``)."""
+
+
+class Readings(NamedTuple):
+    """What a plate batch's control period measured and sent."""
+
+    meas: np.ndarray
+    """(B, 2) float64 measured position (m)."""
+    cmd: np.ndarray
+    """(B, 2) float64 the command clipped to +-max_tilt (rad)."""
+
+
+class Scratch(NamedTuple):
+    """Per-call work rows of a batch period (written before they are read)."""
+
+    kick: np.ndarray
+    """(B, 2) float64 the period's velocity kick (m/s)."""
+    normal: np.ndarray
+    """(B, 2) float64 the period's sensor noise (standard normals)."""
+    observed: np.ndarray
+    """(B, 2) float64 the command leaving the observer's delay line (rad)."""
+
+
+class Period(NamedTuple):
+    """What a plate batch's control period reads."""
+
+    plant: PlantArrays
+    """The plant state."""
+    observer: ObserverArrays
+    """The observer state."""
+    noise: NoiseArrays
+    """The noise buffers (``entry`` advances)."""
+    inputs: Inputs
+    """The command, the active plates and the constants."""
+
+
+class Outcome(NamedTuple):
+    """What a plate batch's control period writes (arrays shaped like their inputs)."""
+
+    plant: PlantArrays
+    """The next plant state (its ``vib_phase_rad`` is not written)."""
+    observer: ObserverArrays
+    """The next observer state."""
+    readings: Readings
+    """The measured position and the clipped command."""
 
 
 # --- rows lo..hi of the batch arrays (a chunk of plates; arrays cross no call per plate) -----
@@ -275,28 +424,31 @@ def shift_rows(lo, hi, queue, cmd, queue_out, applied_out) -> None:
 
 
 @njit
-def advance_rows(lo, hi, k, pos, vel, tilt, t_s, phase, failed, applied, kick, pos_out,
-                 vel_out, tilt_out, t_out, failed_out) -> None:
-    """The plant step of rows lo..hi (:func:`plate_period`): reads the state (``pos``,
-    ``vel``, ``tilt``, ``phase`` (B, 2); ``t_s``, ``failed`` (B,)), the applied command and
-    the kick (B, 2), writes the ``*_out`` rows. A failed plate keeps its last state."""
+def advance_rows(lo, hi, k, s: PlantArrays, kick, out: PlantArrays) -> None:
+    """The plant step of rows lo..hi (:func:`plate_period`): reads the state ``s``, the
+    command applied this period (``out.applied_cmd_rad``, written before) and the kick
+    (B, 2), writes the rows of ``out``. A failed plate keeps its last state."""
     hw = k[PC_HALF_WIDTH]
+    pos, vel, tilt, t_s, phase, applied = (s.pos_m, s.vel_m_s, s.tilt_rad, s.t_s,
+                                           s.vib_phase_rad, out.applied_cmd_rad)
     for b in range(lo, hi):
-        if failed[b]:
+        if s.failed[b]:
             for a in range(2):
-                pos_out[b, a], vel_out[b, a], tilt_out[b, a] = pos[b, a], vel[b, a], tilt[b, a]
-            t_out[b] = t_s[b]
-            failed_out[b] = True
+                out.pos_m[b, a], out.vel_m_s[b, a], out.tilt_rad[b, a] = (pos[b, a], vel[b, a],
+                                                                          tilt[b, a])
+            out.t_s[b] = t_s[b]
+            out.failed[b] = True
             continue
-        x, y, vx, vy, tx, ty = plate_period(
-            k, pos[b, 0], pos[b, 1], vel[b, 0] + kick[b, 0], vel[b, 1] + kick[b, 1],
-            tilt[b, 0], tilt[b, 1], applied[b, 0], applied[b, 1], t_s[b], phase[b, 0],
-            phase[b, 1])
-        pos_out[b, 0], pos_out[b, 1] = x, y
-        vel_out[b, 0], vel_out[b, 1] = vx, vy
-        tilt_out[b, 0], tilt_out[b, 1] = tx, ty
-        t_out[b] = t_s[b] + k[PC_PERIOD]
-        failed_out[b] = k[PC_WALLS] == 0.0 and (abs(x) > hw or abs(y) > hw)
+        ax, sx = _axis_start(k, 0, pos[b, 0], vel[b, 0] + kick[b, 0], tilt[b, 0],
+                             applied[b, 0], phase[b, 0])
+        ay, sy = _axis_start(k, 1, pos[b, 1], vel[b, 1] + kick[b, 1], tilt[b, 1],
+                             applied[b, 1], phase[b, 1])
+        ax, ay = plate_period(k, ax, sx, ay, sy, t_s[b])
+        out.pos_m[b, 0], out.pos_m[b, 1] = ax.x, ay.x
+        out.vel_m_s[b, 0], out.vel_m_s[b, 1] = ax.v, ay.v
+        out.tilt_rad[b, 0], out.tilt_rad[b, 1] = ax.tilt, ay.tilt
+        out.t_s[b] = t_s[b] + k[PC_PERIOD]
+        out.failed[b] = k[PC_WALLS] == 0.0 and (abs(ax.x) > hw or abs(ay.x) > hw)
 
 
 @njit
@@ -308,24 +460,26 @@ def measure_rows(lo, hi, k, pos, normal, out) -> None:
 
 
 @njit
-def observe_rows(lo, hi, o, est, started, z, applied, est_out, started_out) -> None:
-    """:func:`observe_axis` of rows lo..hi: ``est`` (B, 2, 3) (position, velocity, tilt per
-    axis), ``started`` (B,), the measured position ``z`` and the command leaving the
-    observer's delay line ``applied`` (B, 2)."""
+def observe_rows(lo, hi, o, s: ObserverArrays, z, applied, out: ObserverArrays) -> None:
+    """:func:`observe_axis` of rows lo..hi: the estimates and ``started`` of ``s`` into
+    ``out`` (its queue is not written here), with the measured position ``z`` and the
+    command leaving the observer's delay line ``applied`` (B, 2)."""
+    est, est_out = s.est, out.est
     for b in range(lo, hi):
         for a in range(2):
-            est_out[b, a, 0], est_out[b, a, 1], est_out[b, a, 2] = observe_axis(
-                o, started[b], est[b, a, 0], est[b, a, 1], est[b, a, 2], z[b, a],
-                applied[b, a])
-        started_out[b] = True
+            e = observe_axis(o, s.started[b], Estimate(est[b, a, 0], est[b, a, 1], est[b, a, 2]),
+                             z[b, a], applied[b, a])
+            est_out[b, a, 0], est_out[b, a, 1], est_out[b, a, 2] = e.p, e.v, e.tilt
+        out.started[b] = True
 
 
 @njit
-def take_rows(lo, hi, active, index, kick_buf, meas_buf, kick, normal) -> None:
-    """Rows lo..hi's draws of this period from their buffers (``kick_buf``, ``meas_buf``
-    (B, block, 2) at ``index`` (B,), which advances) into ``kick``, ``normal`` (B, 2); a plate
-    outside ``active`` (B,) draws nothing and gets zeros. The caller refills exhausted
-    buffers first (an exhausted index reads the last entry, never past it)."""
+def take_rows(lo, hi, active, noise: NoiseArrays, kick, normal) -> None:
+    """Rows lo..hi's draws of this period from their buffers (``noise``, whose entry
+    advances) into ``kick``, ``normal`` (B, 2); a plate outside ``active`` (B,) draws nothing
+    and gets zeros. The caller refills exhausted buffers first (an exhausted index reads the
+    last entry, never past it)."""
+    index, kick_buf, meas_buf = noise
     last = kick_buf.shape[1] - 1
     for b in range(lo, hi):
         if not active[b]:
@@ -347,45 +501,56 @@ def _chunks(n: int) -> int:
     return (n + CHUNK_PLATES - 1) // CHUNK_PLATES
 
 
+@njit
+def _rows_of(chunk: int, n: int) -> tuple[int, int]:
+    """(lo, hi): the rows of chunk ``chunk`` of a batch of ``n`` plates."""
+    return chunk * CHUNK_PLATES, min(n, (chunk + 1) * CHUNK_PLATES)
+
+
 # --- the batch kernels -----------------------------------------------------------------------
+# The drivers called from Python take each named tuple above as the plain tuple of its fields
+# (``tuple(state)``; a named tuple itself works too) and name it first thing: numba's
+# dispatcher types a plain tuple of arrays in C, a named tuple at about a microsecond more per
+# argument (its class and field names go into the type's fingerprint), which is several
+# percent of a one-plate step.
+#
 # Each batch kernel has a serial and a threaded driver, identical but for ``range`` /
 # ``prange``: two functions, because numba's cache keys a compiled function by its code and
 # argument types, not by its ``parallel`` option (one body compiled twice would share a slot).
 # The threaded one hands its (unsigned) prange index on as int64, so that both call the same
 # compiled chunk functions.
 @njit
-def _plant_chunk(chunk, k, pos, vel, tilt, queue, t_s, phase, failed, cmd, kick, clipped,
-                 pos_out, vel_out, tilt_out, queue_out, applied_out, t_out, failed_out) -> None:
-    """The plant step of one chunk of plates (the command clipped to +-max_tilt)."""
-    n = pos.shape[0]
-    lo, hi = chunk * CHUNK_PLATES, min(n, (chunk + 1) * CHUNK_PLATES)
+def _plant_chunk(chunk, k, s: PlantArrays, cmd, kick, clipped, out: PlantArrays) -> None:
+    """The plant step of one chunk of plates: the command ``cmd`` (B, 2) clipped to
+    +-max_tilt (into ``clipped``), the servo's delay line, then :func:`advance_rows`."""
+    lo, hi = _rows_of(chunk, s.pos_m.shape[0])
     clip_rows(lo, hi, k[PC_MAX_TILT], cmd, clipped)
-    shift_rows(lo, hi, queue, clipped, queue_out, applied_out)
-    advance_rows(lo, hi, k, pos, vel, tilt, t_s, phase, failed, applied_out, kick, pos_out,
-                 vel_out, tilt_out, t_out, failed_out)
+    shift_rows(lo, hi, s.cmd_queue_rad, clipped, out.cmd_queue_rad, out.applied_cmd_rad)
+    advance_rows(lo, hi, k, s, kick, out)
 
 
 @njit
-def plant_serial(pos, vel, tilt, queue, t_s, phase, failed, cmd, kick, c, pos_out, vel_out,
-                 tilt_out, queue_out, applied_out, t_out, failed_out) -> None:
-    """The plant step of a batch (:func:`_plant_chunk`), one chunk after the other."""
+def plant_serial(state: PlantArrays, cmd, kick, c, out: PlantArrays) -> None:
+    """The plant step of a batch (:func:`_plant_chunk`), one chunk after the other: the state
+    ``state``, the command and the kick (B, 2), the plant vector ``c``; writes ``out`` (its
+    ``vib_phase_rad`` excepted)."""
+    s, o = PlantArrays(*state), PlantArrays(*out)
     k = to_fixed_tuple(c, PC_SIZE)
-    clipped = np.empty((pos.shape[0], 2))
-    for chunk in range(_chunks(pos.shape[0])):
-        _plant_chunk(chunk, k, pos, vel, tilt, queue, t_s, phase, failed, cmd, kick, clipped,
-                     pos_out, vel_out, tilt_out, queue_out, applied_out, t_out, failed_out)
+    clipped = np.empty((s.pos_m.shape[0], 2))
+    for chunk in range(_chunks(s.pos_m.shape[0])):
+        _plant_chunk(chunk, k, s, cmd, kick, clipped, o)
 
 
 @njit(parallel=True)
-def plant_parallel(pos, vel, tilt, queue, t_s, phase, failed, cmd, kick, c, pos_out, vel_out,
-                   tilt_out, queue_out, applied_out, t_out, failed_out) -> None:
-    """:func:`plant_serial` with its chunks split over numba's threads (the same numbers)."""
+def plant_parallel(state: PlantArrays, cmd, kick, c, out: PlantArrays) -> None:
+    """:func:`plant_serial` with its chunks split over numba's threads (the same numbers;
+    the threaded loop names its arguments inside, see :func:`batch_parallel`)."""
     k = to_fixed_tuple(c, PC_SIZE)
-    clipped = np.empty((pos.shape[0], 2))
-    for chunk in prange(_chunks(pos.shape[0])):
-        _plant_chunk(np.int64(chunk), k, pos, vel, tilt, queue, t_s, phase, failed, cmd, kick,
-                     clipped, pos_out, vel_out, tilt_out, queue_out, applied_out, t_out,
-                     failed_out)
+    n = PlantArrays(*state).pos_m.shape[0]
+    clipped = np.empty((n, 2))
+    for chunk in prange(_chunks(n)):
+        _plant_chunk(np.int64(chunk), k, PlantArrays(*state), cmd, kick, clipped,
+                     PlantArrays(*out))
 
 
 @njit
@@ -395,20 +560,24 @@ def measure_batch(pos, normal, c, out) -> None:
 
 
 @njit
-def observe_batch(est, queue, started, z, cmd, oc, est_out, queue_out, started_out) -> None:
-    """The observer update of every plate (the command clipped to +-max_tilt)."""
+def observe_batch(state: ObserverArrays, z, cmd, oc, out: ObserverArrays) -> None:
+    """The observer update of every plate: the state ``state``, the measured position ``z``
+    and the command ``cmd`` (B, 2) (clipped to +-max_tilt), the observer vector ``oc``;
+    writes ``out``."""
+    s, so = ObserverArrays(*state), ObserverArrays(*out)
     o = to_fixed_tuple(oc, OC_SIZE)
-    n = est.shape[0]
+    n = s.est.shape[0]
     clipped, applied = np.empty((n, 2)), np.empty((n, 2))
     clip_rows(FIRST_ROW, n, o[OC_MAX_TILT], cmd, clipped)
-    shift_rows(FIRST_ROW, n, queue, clipped, queue_out, applied)
-    observe_rows(FIRST_ROW, n, o, est, started, z, applied, est_out, started_out)
+    shift_rows(FIRST_ROW, n, s.cmd_queue_rad, clipped, so.cmd_queue_rad, applied)
+    observe_rows(FIRST_ROW, n, o, s, z, applied, so)
 
 
 @njit
 def take_noise_batch(active, index, kick_buf, meas_buf, kick, normal) -> None:
     """The period's draws of every plate (:func:`take_rows`)."""
-    take_rows(FIRST_ROW, index.shape[0], active, index, kick_buf, meas_buf, kick, normal)
+    take_rows(FIRST_ROW, index.shape[0], active, NoiseArrays(index, kick_buf, meas_buf), kick,
+              normal)
 
 
 BATCH_ARRAYS = ("state.pos_m", "state.vel_m_s", "state.tilt_rad", "state.cmd_queue_rad",
@@ -423,112 +592,120 @@ NEEDS_REFILL = -1
 
 
 @njit
-def _bad_shape(pos, vel, tilt, queue, t_s, phase, failed, cmd, active, index, kick_buf,
-               meas_buf, est, oqueue, started) -> int:
-    """0 when the arrays have the shapes of one batch of ``pos.shape[0]`` plates, else
-    1 + the position of the first that does not (the kernels do not check bounds)."""
-    n = pos.shape[0]
-    pairs = (pos.shape, vel.shape, tilt.shape, phase.shape, cmd.shape)
+def _bad_shape(p: Period) -> int:
+    """0 when the arrays of ``p`` have the shapes of one batch of ``B`` plates, else 1 + the
+    position in :data:`BATCH_ARRAYS` of the first that does not (the kernels do not check
+    bounds)."""
+    s, obs, noise = p.plant, p.observer, p.noise
+    n = s.pos_m.shape[0]
+    pairs = (s.pos_m.shape, s.vel_m_s.shape, s.tilt_rad.shape, s.vib_phase_rad.shape,
+             p.inputs.cmd.shape)
     for j, at in enumerate((0, 1, 2, 5, 7)):
         if pairs[j][0] != n or pairs[j][1] != 2:
             return at + 1
-    if queue.shape[0] != n or queue.shape[2] != 2:
+    if s.cmd_queue_rad.shape[0] != n or s.cmd_queue_rad.shape[2] != 2:
         return 4
-    rows = (t_s.shape[0], failed.shape[0], active.shape[0], index.shape[0])
+    rows = (s.t_s.shape[0], s.failed.shape[0], p.inputs.active.shape[0], noise.entry.shape[0])
     for j, at in enumerate((4, 6, 8, 9)):
         if rows[j] != n:
             return at + 1
-    if kick_buf.shape[0] != n or kick_buf.shape[1] < 1 or kick_buf.shape[2] != 2:
+    kick = noise.kick.shape
+    if kick[0] != n or kick[1] < 1 or kick[2] != 2:
         return 11
-    if meas_buf.shape != kick_buf.shape:
+    if noise.meas.shape != kick:
         return 12
-    if est.shape[0] != n or est.shape[1] != 2 or est.shape[2] != 3:
+    if obs.est.shape[0] != n or obs.est.shape[1] != 2 or obs.est.shape[2] != 3:
         return 13
-    if oqueue.shape[0] != n or oqueue.shape[1] != queue.shape[1] or oqueue.shape[2] != 2:
+    queue = obs.cmd_queue_rad.shape
+    if queue[0] != n or queue[1] != s.cmd_queue_rad.shape[1] or queue[2] != 2:
         return 14
-    if started.shape[0] != n:
+    if obs.started.shape[0] != n:
         return 15
     return 0
 
 
 @njit
-def _batch_ready(pos, vel, tilt, queue, t_s, phase, failed, cmd, active, index, kick_buf,
-                 meas_buf, est, oqueue, started) -> int:
-    """0 when a batch period can run; else 1 + the position in :data:`BATCH_ARRAYS` of an
+def _batch_ready(p: Period) -> int:
+    """0 when the period ``p`` can run; else 1 + the position in :data:`BATCH_ARRAYS` of an
     array whose shape is wrong, or :data:`NEEDS_REFILL`."""
-    bad = _bad_shape(pos, vel, tilt, queue, t_s, phase, failed, cmd, active, index, kick_buf,
-                     meas_buf, est, oqueue, started)
+    bad = _bad_shape(p)
     if bad:
         return bad
-    for b in range(pos.shape[0]):
-        if active[b] and index[b] >= kick_buf.shape[1]:
+    active, index, block = p.inputs.active, p.noise.entry, p.noise.kick.shape[1]
+    for b in range(index.shape[0]):
+        if active[b] and index[b] >= block:
             return NEEDS_REFILL
     return 0
 
 
 @njit
-def _batch_chunk(chunk, k, o, pos, vel, tilt, queue, t_s, phase, failed, cmd, active, index,
-                 kick_buf, meas_buf, est, oqueue, started, kick, normal, observed, pos_out,
-                 vel_out, tilt_out, queue_out, applied_out, t_out, failed_out, meas_out,
-                 est_out, oqueue_out, started_out, cmd_out) -> None:
-    """One control period of one chunk of plates: the period's noise (:func:`take_rows`),
-    the command clipped to +-max_tilt (into ``cmd_out``), the plant (:func:`shift_rows`,
-    :func:`advance_rows`), the sensor (:func:`measure_rows`) and the observer
-    (:func:`shift_rows`, :func:`observe_rows`); ``kick``, ``normal``, ``observed`` (B, 2)
-    are scratch."""
-    n = pos.shape[0]
-    lo, hi = chunk * CHUNK_PLATES, min(n, (chunk + 1) * CHUNK_PLATES)
-    take_rows(lo, hi, active, index, kick_buf, meas_buf, kick, normal)
-    clip_rows(lo, hi, k[PC_MAX_TILT], cmd, cmd_out)
-    shift_rows(lo, hi, queue, cmd_out, queue_out, applied_out)
-    advance_rows(lo, hi, k, pos, vel, tilt, t_s, phase, failed, applied_out, kick, pos_out,
-                 vel_out, tilt_out, t_out, failed_out)
-    measure_rows(lo, hi, k, pos_out, normal, meas_out)
-    shift_rows(lo, hi, oqueue, cmd_out, oqueue_out, observed)
-    observe_rows(lo, hi, o, est, started, meas_out, observed, est_out, started_out)
+def _batch_chunk(chunk, k, o, p: Period, work: Scratch, out: Outcome) -> None:
+    """One control period of one chunk of plates (``k``, ``o``: the plant and observer
+    tuples): the period's noise (:func:`take_rows`), the command clipped to +-max_tilt (into
+    ``out.readings.cmd``), the plant (:func:`shift_rows`, :func:`advance_rows`), the sensor
+    (:func:`measure_rows`) and the observer (:func:`shift_rows`, :func:`observe_rows`)."""
+    lo, hi = _rows_of(chunk, p.plant.pos_m.shape[0])
+    s, new, meas, cmd = p.plant, out.plant, out.readings.meas, out.readings.cmd
+    take_rows(lo, hi, p.inputs.active, p.noise, work.kick, work.normal)
+    clip_rows(lo, hi, k[PC_MAX_TILT], p.inputs.cmd, cmd)
+    shift_rows(lo, hi, s.cmd_queue_rad, cmd, new.cmd_queue_rad, new.applied_cmd_rad)
+    advance_rows(lo, hi, k, s, work.kick, new)
+    measure_rows(lo, hi, k, new.pos_m, work.normal, meas)
+    shift_rows(lo, hi, p.observer.cmd_queue_rad, cmd, out.observer.cmd_queue_rad,
+               work.observed)
+    observe_rows(lo, hi, o, p.observer, meas, work.observed, out.observer)
 
 
 @njit
-def batch_serial(pos, vel, tilt, queue, t_s, phase, failed, cmd, active, index, kick_buf,
-                 meas_buf, est, oqueue, started, c, oc, pos_out, vel_out, tilt_out, queue_out,
-                 applied_out, t_out, failed_out, meas_out, est_out, oqueue_out, started_out,
-                 cmd_out) -> int:
-    """One control period of a :class:`~snnctl.envs.ball_on_plate.PlateBatch`
-    (:func:`_batch_chunk`), one chunk after the other. Reads the plant and observer state,
-    writes the ``*_out`` arrays (shaped like their inputs) and advances ``index``. Returns 0;
+def _period(state: PlantArrays, obs: ObserverArrays, noise: NoiseArrays,
+            inputs: Inputs) -> Period:
+    """The drivers' arguments that a period reads, named."""
+    return Period(PlantArrays(*state), ObserverArrays(*obs), NoiseArrays(*noise), Inputs(*inputs))
+
+
+@njit
+def _outcome(new: PlantArrays, new_obs: ObserverArrays, readings: Readings) -> Outcome:
+    """The drivers' arguments that a period writes, named."""
+    return Outcome(PlantArrays(*new), ObserverArrays(*new_obs), Readings(*readings))
+
+
+@njit
+def batch_serial(state: PlantArrays, obs: ObserverArrays, noise: NoiseArrays, inputs: Inputs,
+                 new: PlantArrays, new_obs: ObserverArrays, readings: Readings) -> int:
+    """One control period of a :class:`~snnctl.physics.batch.PlateBatch`
+    (:func:`_batch_chunk`), one chunk after the other: reads the plant and observer state,
+    the noise buffers (advancing their index) and the inputs, writes ``new``, ``new_obs`` (its
+    ``vib_phase_rad`` excepted) and ``readings`` (arrays shaped like their inputs). Returns 0;
     or, computing nothing, :data:`NEEDS_REFILL`, or 1 + the position in :data:`BATCH_ARRAYS`
     of an array whose shape is wrong."""
-    code = _batch_ready(pos, vel, tilt, queue, t_s, phase, failed, cmd, active, index,
-                        kick_buf, meas_buf, est, oqueue, started)
+    p = _period(state, obs, noise, inputs)
+    code = _batch_ready(p)
     if code:
         return code
-    k, o = to_fixed_tuple(c, PC_SIZE), to_fixed_tuple(oc, OC_SIZE)
-    n = pos.shape[0]
-    kick, normal, observed = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
+    k, o = to_fixed_tuple(p.inputs.plant, PC_SIZE), to_fixed_tuple(p.inputs.observer, OC_SIZE)
+    n = p.plant.pos_m.shape[0]
+    work = Scratch(np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)))
+    out = _outcome(new, new_obs, readings)
     for chunk in range(_chunks(n)):
-        _batch_chunk(chunk, k, o, pos, vel, tilt, queue, t_s, phase, failed, cmd, active,
-                     index, kick_buf, meas_buf, est, oqueue, started, kick, normal, observed,
-                     pos_out, vel_out, tilt_out, queue_out, applied_out, t_out, failed_out,
-                     meas_out, est_out, oqueue_out, started_out, cmd_out)
+        _batch_chunk(chunk, k, o, p, work, out)
     return 0
 
 
 @njit(parallel=True)
-def batch_parallel(pos, vel, tilt, queue, t_s, phase, failed, cmd, active, index, kick_buf,
-                   meas_buf, est, oqueue, started, c, oc, pos_out, vel_out, tilt_out,
-                   queue_out, applied_out, t_out, failed_out, meas_out, est_out, oqueue_out,
-                   started_out, cmd_out) -> int:
-    """:func:`batch_serial` with its chunks split over numba's threads (the same numbers)."""
-    code = _batch_ready(pos, vel, tilt, queue, t_s, phase, failed, cmd, active, index,
-                        kick_buf, meas_buf, est, oqueue, started)
+def batch_parallel(state: PlantArrays, obs: ObserverArrays, noise: NoiseArrays,
+                   inputs: Inputs, new: PlantArrays, new_obs: ObserverArrays,
+                   readings: Readings) -> int:
+    """:func:`batch_serial` with its chunks split over numba's threads (the same numbers).
+    The threaded loop names its arguments inside: numba hands it no nested named tuple, and a
+    flat one only when made by its class right there (like ``work``)."""
+    p = _period(state, obs, noise, inputs)
+    code = _batch_ready(p)
     if code:
         return code
-    k, o = to_fixed_tuple(c, PC_SIZE), to_fixed_tuple(oc, OC_SIZE)
-    n = pos.shape[0]
-    kick, normal, observed = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
+    k, o = to_fixed_tuple(p.inputs.plant, PC_SIZE), to_fixed_tuple(p.inputs.observer, OC_SIZE)
+    n = p.plant.pos_m.shape[0]
+    work = Scratch(np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)))
     for chunk in prange(_chunks(n)):
-        _batch_chunk(np.int64(chunk), k, o, pos, vel, tilt, queue, t_s, phase, failed, cmd, active,
-                     index, kick_buf, meas_buf, est, oqueue, started, kick, normal, observed,
-                     pos_out, vel_out, tilt_out, queue_out, applied_out, t_out, failed_out,
-                     meas_out, est_out, oqueue_out, started_out, cmd_out)
+        _batch_chunk(np.int64(chunk), k, o, _period(state, obs, noise, inputs), work,
+                     _outcome(new, new_obs, readings))
     return 0

@@ -173,8 +173,7 @@ def observer_update(state: ObserverState, pos_meas_m: np.ndarray, cmd_rad: np.nd
     cmd = kernel_array(cmd_rad, FLOAT, (b, 2), "cmd_rad")
     out = ObserverState(est=np.empty(est.shape), cmd_queue_rad=np.empty(queue.shape),
                         started=np.empty(b, dtype=bool))
-    kn.observe_batch(est, queue, started, z, cmd, observer_constants(params), out.est,
-                     out.cmd_queue_rad, out.started)
+    kn.observe_batch((est, queue, started), z, cmd, observer_constants(params), tuple(out))
     return out
 
 

@@ -373,10 +373,9 @@ def plant_step(state: PlantState, cmd_rad: np.ndarray, params: PlantParams,
                      cmd_queue_rad=np.empty(s.cmd_queue_rad.shape),
                      applied_cmd_rad=np.empty(pair), t_s=np.empty(batch),
                      vib_phase_rad=s.vib_phase_rad, failed=np.empty(batch, dtype=bool))
-    run_kernel(kn.plant_serial, kn.plant_parallel, batch, s.pos_m, s.vel_m_s, s.tilt_rad,
-               s.cmd_queue_rad, s.t_s, s.vib_phase_rad, s.failed, cmd, kick,
-               plant_constants(params), out.pos_m, out.vel_m_s, out.tilt_rad, out.cmd_queue_rad,
-               out.applied_cmd_rad, out.t_s, out.failed)
+    # (the kernel never reads the state's applied command: out's array stands in for it)
+    run_kernel(kn.plant_serial, kn.plant_parallel, batch, (*s[:4], out.applied_cmd_rad, *s[5:]),
+               cmd, kick, plant_constants(params), tuple(out))
     return out
 
 
