@@ -17,7 +17,7 @@ neurons that spiked only (sparse rows of the connectivity); the STDP is evaluate
 plastic synapses whose pre-synaptic neuron can spike in the state; and, unless the spikes are
 recorded, a neuron is left out in a lane once its spikes can no longer reach a reported
 neuron (PM, or a plastic synapse's post-synaptic neuron of the state) before that lane's
-decision ends (``_Graph.reach``). A rule with a TD critic has its pending rewards settled in
+decision ends (``Graph.reach``). A rule with a TD critic has its pending rewards settled in
 the same kernel call as the decision (``Traces.settle``). Kernels get NumPy views of the
 network's tensors on every call and keep nothing between calls but the network's structure
 (rebuilt whenever a fixed weight or the bias changes).
@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -35,11 +35,13 @@ import torch
 from snnctl.common import jit
 from snnctl.snn import plasticity as pl
 from snnctl.snn.backends.numba_kernels import (
+    Graph,
+    Rule,
     _release,
     _settle_release,
     reach_steps,
 )
-from snnctl.snn.backends.numba_lanes import decide, decide_parallel
+from snnctl.snn.backends.numba_lanes import Inputs, Learning, Outputs, decide, decide_parallel
 from snnctl.snn.noise import noise_table
 from snnctl.snn.structure import (
     INPUT_POPULATION,
@@ -66,9 +68,11 @@ _EMPTY_F32_2D = np.zeros((0, 0), dtype=np.float32)
 _EMPTY_BOOL_3D = np.zeros((1, 1, 1), dtype=np.bool_)
 _EMPTY_I64 = np.zeros(0, dtype=np.int64)
 _EMPTY_F32 = np.zeros(0, dtype=np.float32)
-_NO_RULE = (_EMPTY_F32_2D, _EMPTY_F32, _EMPTY_F32, np.zeros(0, dtype=np.bool_), _EMPTY_I64,
-            _EMPTY_F32, np.zeros((0, 2), dtype=np.int64), _EMPTY_F32,
-            np.zeros((0, 2), dtype=np.float32), _EMPTY_F32, _EMPTY_F32)
+_NO_RULE = tuple(Rule(
+    baseline=_EMPTY_F32_2D, pending_reward=_EMPTY_F32, pending_discount=_EMPTY_F32,
+    has_pending=np.zeros(0, dtype=np.bool_), last_state=_EMPTY_I64, dopamine=_EMPTY_F32,
+    proj=np.zeros((0, 2), dtype=np.int64), signs=_EMPTY_F32,
+    bounds=np.zeros((0, 2), dtype=np.float32), td=_EMPTY_F32, release=_EMPTY_F32))
 """The kernels' ``rule`` tuple of a decision that settles nothing (the types of a rule's)."""
 
 
@@ -83,51 +87,8 @@ def unavailable(net: BDMSNN) -> str | None:
     return None
 
 
-class _Graph(NamedTuple):
-    """The network's structure as flat arrays (global neuron indices)."""
-
-    bias: np.ndarray
-    """(N,) float64 bias current."""
-    f_ptr: np.ndarray
-    """(N+1,) fixed synapses of pre-synaptic neuron i: f_ptr[i]..f_ptr[i+1]."""
-    f_post: np.ndarray
-    f_w: np.ndarray
-    """(E,) float64 signed weight."""
-    p_ptr: np.ndarray
-    """(N+1,) plastic synapses of pre-synaptic neuron i (all projections)."""
-    p_post: np.ndarray
-    p_sign: np.ndarray
-    """(S,) float64 sign of the synapse's current (+1 excitatory, -1 inhibitory)."""
-    p_proj: np.ndarray
-    """(S,) which plastic projection."""
-    p_k: np.ndarray
-    """(S,) synapse index within its projection."""
-    p_e: np.ndarray
-    """(S,) index into the rule's eligibility (B, S)."""
-    post_slot: np.ndarray
-    """(N,) index of each neuron's post-synaptic trace, -1 if it is no plastic target."""
-    always: np.ndarray
-    """Neurons updated on every step whatever their input: those with a bias current (every
-    neuron when a neuron at rest without input could still change: v_rest != 0, a negative
-    threshold or a positive floor)."""
-    can: np.ndarray
-    """(ns, N) bool: neuron j can spike in a decision in state s."""
-    reach: np.ndarray
-    """(ns, N) steps from a spike of each neuron to a spike the decision in each state
-    reports (:func:`~.numba_kernels.reach_steps`): a decision leaves out the neurons that can
-    no longer reach one before it ends."""
-    ints: np.ndarray
-    """Scalars: see ``_I_*``."""
-    lif: np.ndarray
-    """float32 decay, gain, v_rest, threshold, v_reset, v_floor."""
-
-
-# Indices into _Graph.ints
-(_I_NS, _I_NA, _I_T, _I_FB, _I_COUNT, _I_IN0, _I_NOISE0, _I_PM0, _I_HAS_FLOOR, _I_SKIP,
- _I_NPOST, _I_WINDOW) = range(12)
-
-
-def _graph(net: BDMSNN) -> _Graph:
+def _graph(net: BDMSNN) -> Graph:
+    """The network's structure (:class:`~.numba_kernels.Graph`)."""
     c = net.config
     N, na = net.n_neurons, net.na
     W = net.fixed_weights()
@@ -163,12 +124,11 @@ def _graph(net: BDMSNN) -> _Graph:
     a_ptr = np.zeros(N + 1, dtype=np.int64)
     np.cumsum(np.bincount(pres, minlength=N), out=a_ptr[1:])
     a_post = np.concatenate([f_post, p_post])[np.argsort(pres, kind="stable")]
-    reach, can = _call(reach_steps, net.ns, na, in0, noise0, pm0, a_ptr, a_post, p_ptr,
-                       p_post, active)
     ints = np.array([net.ns, na, net.horizon, c.feedback_steps, c.readout == "count",
                      in0, noise0, pm0, has_floor, skip, len(posts),
-                     net.noise_window], dtype=np.int64)
-    return _Graph(
+                     net.noise_window], dtype=np.int64)            # (the I_* indices)
+    reach, can = _call(reach_steps, ints, a_ptr, a_post, p_ptr, p_post, active)
+    return Graph(
         bias=net.bias.to(torch.float64).numpy().copy(), f_ptr=f_ptr,
         f_post=f_post, f_w=W[pre, post].to(torch.float64).numpy(),
         p_ptr=p_ptr, p_post=p_post,
@@ -223,8 +183,9 @@ class NumbaBackend:
         if why is not None:
             raise ValueError(f"backend='numba' cannot run this network: {why}")
         self._key: tuple = ()
-        self._graph: _Graph | None = None
+        self._graph: Graph | None = None
         self._graph_args: tuple = ()
+        """The graph as the decision kernel takes it (the plain tuple of its fields)."""
         self._trace_key: tuple | None = None
         self._trace_arrays: tuple[np.ndarray, np.ndarray] = (np.zeros(5, np.float32),
                                                             np.ones(1, np.float32))
@@ -252,9 +213,7 @@ class NumbaBackend:
         if self._graph is None or key != self._key:
             g = _graph(net)
             self._graph, self._key = g, key
-            self._graph_args = (g.bias, g.f_ptr, g.f_post, g.f_w, g.p_ptr, g.p_post, g.p_sign,
-                                g.p_proj, g.p_k, g.p_e, g.post_slot, g.always, g.reach, g.can,
-                                g.ints, g.lif)
+            self._graph_args = tuple(g)
 
     def _weights(self) -> tuple[np.ndarray, ...]:
         return tuple([self._np(buffers(p)["weight"], torch.float32, name)
@@ -282,19 +241,24 @@ class NumbaBackend:
         silent = np.empty(B, dtype=np.bool_)
         pm = np.empty((B, na), dtype=np.int64)
         rule = traces.settle if traces is not None else None
-        args = (rule is not None, _NO_RULE if rule is None else self._rule_arrays(rule),
-                state.numpy(), self._np(bufs["visits"], torch.float32, "visits"),
-                self._np(bufs["noise_pos"], torch.int64, "noise_pos"), self._table,
-                *self._graph_args, self._weights(), c.input_current,
-                explore and c.explore_std > 0, c.explore_std, c.explore_half_visits, learn,
-                elig, tp, carry, powers, record, raster, action,
-                steps, silent, pm)
+        inputs = Inputs(state=state.numpy(),
+                        visits=self._np(bufs["visits"], torch.float32, "visits"),
+                        noise_pos=self._np(bufs["noise_pos"], torch.int64, "noise_pos"),
+                        table=self._table, weights=self._weights(),
+                        input_current=c.input_current, explore=explore and c.explore_std > 0,
+                        explore_std=c.explore_std, half_visits=c.explore_half_visits)
+        learning = Learning(learn=learn, elig=elig, trace=tp, carry=carry, powers=powers)
+        outputs = Outputs(record=record, raster=raster, action=action, steps=steps,
+                          silent=silent, pm_spikes=pm)
+        # (the kernels take each named tuple as the plain tuple of its fields: faster dispatch)
+        args = (rule is not None, _NO_RULE if rule is None else tuple(self._rule_arrays(rule)),
+                self._graph_args, tuple(inputs), tuple(learning), tuple(outputs), LANES)
         threads = torch.get_num_threads() if B >= PARALLEL_MIN_BATCH else 1
         if threads > 1:
             jit.set_threads(threads)
-            bad = _call(decide_parallel, threads, *args, LANES)
+            bad = _call(decide_parallel, threads, *args)
         else:
-            bad = _call(decide, *args, LANES)
+            bad = _call(decide, *args)
         if bad and rule is not None:
             self._check(bad, rule)
         rast = None
@@ -316,17 +280,15 @@ class NumbaBackend:
         return self._trace_arrays
 
     # --- the rule's reward bookkeeping -------------------------------------------------------
-    def _rule(self, rule: RSTDPRule) -> tuple[Any, ...]:
+    def _rule(self, rule: RSTDPRule) -> tuple[Rule, np.ndarray, tuple[np.ndarray, ...]]:
         """(rule, elig, ws): :meth:`_rule_arrays`, the rule's eligibility, the plastic
         weights."""
         return (self._rule_arrays(rule),
                 self._np(buffers(rule)["elig"], torch.float32, "rule eligibility"),
                 self._weights())
 
-    def _rule_arrays(self, rule: RSTDPRule) -> tuple[np.ndarray, ...]:
-        """The rule's buffers (views) and constants as the kernels' ``rule`` tuple: V,
-        pending reward and discount, has_pending, last_state, dopamine, the projections'
-        offsets and signs, bounds, TD constants, release constants."""
+    def _rule_arrays(self, rule: RSTDPRule) -> Rule:
+        """The rule's buffers (views) and constants as the kernels' :class:`Rule`."""
         k = rule.constants()
         bounds = tuple([(p.w_min, p.w_max) for _, p, _ in self._projs])
         if (k, bounds) != self._rule_key:
@@ -336,13 +298,13 @@ class NumbaBackend:
                 np.array([k.learning_rate, k.dopamine_decay], dtype=np.float32))
             self._rule_key = (k, bounds)
         b = buffers(rule)
-        return (self._np(b["baseline"], torch.float32, "the critic (baseline)"),
-                self._np(b["pending_reward"], torch.float32, "pending_reward"),
-                self._np(b["pending_discount"], torch.float32, "pending_discount"),
-                self._np(b["has_pending"], torch.bool, "has_pending"),
-                self._np(b["last_state"], torch.int64, "last_state"),
-                self._np(b["dopamine"], torch.float32, "dopamine"),
-                self._rule_ints, self._signs) + self._rule_consts
+        return Rule(self._np(b["baseline"], torch.float32, "the critic (baseline)"),
+                    self._np(b["pending_reward"], torch.float32, "pending_reward"),
+                    self._np(b["pending_discount"], torch.float32, "pending_discount"),
+                    self._np(b["has_pending"], torch.bool, "has_pending"),
+                    self._np(b["last_state"], torch.int64, "last_state"),
+                    self._np(b["dopamine"], torch.float32, "dopamine"),
+                    self._rule_ints, self._signs, *self._rule_consts)
 
     @staticmethod
     def _check(bad: int, rule: RSTDPRule) -> None:
@@ -353,14 +315,11 @@ class NumbaBackend:
                              f"rows were not settled")
 
     def settle(self, rule: RSTDPRule, rows: Any, next_state: torch.Tensor | None) -> None:
-        (V, pend, pdisc, has_pend, last, dop, ri, signs, bounds, td_k, rel_k), elig, ws = \
-            self._rule(rule)
-        B = V.shape[0]
+        arrays, elig, ws = self._rule(rule)
+        B = arrays.baseline.shape[0]
         r = np.array(_rows(rows, np.bool_, B, "rows"))
         nxt = _EMPTY_I64 if next_state is None else _rows(next_state, np.int64, B, "next state")
-        bad = _call(_settle_release, r, nxt, next_state is not None, V, pend, pdisc, has_pend,
-                    last, td_k, np.empty(B, dtype=np.float32), dop, elig, ws, ri, signs, bounds,
-                    rel_k)
+        bad = _call(_settle_release, r, nxt, next_state is not None, tuple(arrays), elig, ws)
         self._check(bad, rule)
 
     def stage_reward(self, rule: RSTDPRule, reward: Any, active: Any,
@@ -382,8 +341,7 @@ class NumbaBackend:
                 self.settle(rule, ended, None)
 
     def release(self, rule: RSTDPRule, release: Any, rows: Any) -> None:
-        (_, _, _, _, _, dop, ri, signs, bounds, _, rel_k), elig, ws = self._rule(rule)
-        B = dop.shape[0]
+        arrays, elig, ws = self._rule(rule)
+        B = arrays.dopamine.shape[0]
         _call(_release, _rows(rows, np.bool_, B, "rows"),
-              _rows(release, np.float32, B, "release"), dop, elig, ws, ri, signs, bounds,
-              rel_k)
+              _rows(release, np.float32, B, "release"), tuple(arrays), elig, ws)

@@ -1,12 +1,22 @@
-"""The numba backend's kernels: the network's reach, the rule's bookkeeping, and the scalar
-helpers the decision kernel (:mod:`.numba_lanes`) is built from.
+"""The numba backend's kernels: the network's structure and reach, the rule's bookkeeping, and
+the scalar helpers the decision kernel (:mod:`.numba_lanes`) is built from.
 
 Plain functions over NumPy arrays (see :mod:`.numba` for what they compute and why they are
-fast); :mod:`snnctl.snn.plasticity` and :func:`snnctl.snn.lif.membrane_step` are compiled
-into them from the same Python source the reference backend runs.
+fast), grouped in named tuples: the network's constant structure (:class:`Graph`, its scalars
+named by the ``I_*`` indices and its LIF constants by ``LIF_*``) and the rule's buffers and
+constants (:class:`Rule`). :mod:`snnctl.snn.plasticity` and
+:func:`snnctl.snn.lif.membrane_step` are compiled into them from the same Python source the
+reference backend runs.
+
+The kernels called from Python take each named tuple as the plain tuple of its fields
+(``tuple(graph)``; the named tuple itself works too) and name it first thing (``Graph(*g)``):
+numba's dispatcher types a plain tuple of arrays in C, a named tuple at about a microsecond
+more per call (its class and field names go into the type's fingerprint).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,6 +32,133 @@ _td_error = jit.inline(pl.td_error)
 _critic_step = jit.inline(pl.critic_step)
 _dopamine_step = jit.inline(pl.dopamine_step)
 _weight_step = jit.inline(pl.weight_step)
+
+
+
+# Indices into Graph.ints (the network's scalars)
+I_NS = 0
+"""Input states."""
+I_NA = 1
+"""Actions (PM neurons, noise neurons per state)."""
+I_T = 2
+"""Decision horizon (steps)."""
+I_FB = 3
+"""Feedback steps after the first PM spike (``first`` readout)."""
+I_COUNT = 4
+"""1: the readout counts PM spikes over the horizon; 0: the first PM spike decides."""
+I_IN0 = 5
+"""First input neuron (state s drives neuron I_IN0 + s)."""
+I_NOISE0 = 6
+"""First noise neuron (state s, action a: I_NOISE0 + s * na + a)."""
+I_PM0 = 7
+"""First PM (readout) neuron."""
+I_HAS_FLOOR = 8
+"""1: the membrane has a floor (LIF_FLOOR)."""
+I_SKIP = 9
+"""1: a neuron at rest without input stays at rest (neurons may be skipped)."""
+I_NPOST = 10
+"""Neurons that are post-synaptic to a plastic synapse."""
+I_WINDOW = 11
+"""Noise table entries a decision consumes (the noise position advances by it)."""
+I_SIZE = 12
+"""Length of Graph.ints."""
+
+# Indices into Graph.lif (float32)
+LIF_DECAY = 0
+"""Membrane decay per step."""
+LIF_GAIN = 1
+"""Input gain."""
+LIF_REST = 2
+"""Resting potential."""
+LIF_THRESHOLD = 3
+"""Spike threshold."""
+LIF_RESET = 4
+"""Potential after a spike."""
+LIF_FLOOR = 5
+"""Lowest potential (when I_HAS_FLOOR)."""
+
+# Indices into Rule.td and Rule.release (float32)
+TD_ONE_MINUS_GAMMA = 0
+"""1 - gamma."""
+TD_GAMMA = 1
+"""The discount gamma."""
+TD_CRITIC_RATE = 2
+"""The critic's learning rate."""
+REL_LEARNING_RATE = 0
+"""Learning rate of the weight change."""
+REL_DOPAMINE_DECAY = 1
+"""Dopamine decay per release."""
+
+
+class Graph(NamedTuple):
+    """The network's constant structure as flat arrays (global neuron indices; N neurons, E
+    fixed and S plastic synapses, ns states), rebuilt whenever a fixed weight or the bias
+    changes."""
+
+    bias: np.ndarray
+    """(N,) float64 bias current."""
+    f_ptr: np.ndarray
+    """(N+1,) int64: the fixed synapses of pre-synaptic neuron i are f_ptr[i]..f_ptr[i+1]."""
+    f_post: np.ndarray
+    """(E,) int64 post-synaptic neuron."""
+    f_w: np.ndarray
+    """(E,) float64 signed weight."""
+    p_ptr: np.ndarray
+    """(N+1,) int64 plastic synapses of pre-synaptic neuron i (all projections)."""
+    p_post: np.ndarray
+    """(S,) int64 post-synaptic neuron."""
+    p_sign: np.ndarray
+    """(S,) float64 sign of the synapse's current (+1 excitatory, -1 inhibitory)."""
+    p_proj: np.ndarray
+    """(S,) int64 which plastic projection."""
+    p_k: np.ndarray
+    """(S,) int64 synapse index within its projection."""
+    p_e: np.ndarray
+    """(S,) int64 index into the eligibility (B, S)."""
+    post_slot: np.ndarray
+    """(N,) int64 index of each neuron's post-synaptic trace, -1 if it is no plastic target."""
+    always: np.ndarray
+    """int64 neurons updated on every step whatever their input: those with a bias current
+    (every neuron when a neuron at rest without input could still change: v_rest != 0, a
+    negative threshold or a positive floor)."""
+    can: np.ndarray
+    """(ns, N) bool: neuron j can spike in a decision in state s."""
+    reach: np.ndarray
+    """(ns, N) int64 steps from a spike of each neuron to a spike the decision in each state
+    reports (:func:`reach_steps`): a decision leaves out the neurons that can no longer reach
+    one before it ends."""
+    ints: np.ndarray
+    """(I_SIZE,) int64 scalars, named by the ``I_*`` indices."""
+    lif: np.ndarray
+    """(6,) float32 LIF constants, named by the ``LIF_*`` indices."""
+
+
+class Rule(NamedTuple):
+    """The R-STDP rule's buffers (views of its tensors, B rows; ns states, P plastic
+    projections) and constants."""
+
+    baseline: np.ndarray
+    """(B, ns) float32 the critic V."""
+    pending_reward: np.ndarray
+    """(B,) float32 the reward held until the next state is known."""
+    pending_discount: np.ndarray
+    """(B,) float32 its discount."""
+    has_pending: np.ndarray
+    """(B,) bool a reward is held."""
+    last_state: np.ndarray
+    """(B,) int64 the state the held reward was earned in."""
+    dopamine: np.ndarray
+    """(B,) float32 dopamine level."""
+    proj: np.ndarray
+    """(P, 2) int64 each plastic projection's offset and size in the eligibility."""
+    signs: np.ndarray
+    """(P,) float32 each projection's dopamine sign."""
+    bounds: np.ndarray
+    """(P, 2) float32 each projection's weight bounds (w_min, w_max)."""
+    td: np.ndarray
+    """(3,) float32 TD constants, named by the ``TD_*`` indices."""
+    release: np.ndarray
+    """(2,) float32 release constants, named by the ``REL_*`` indices."""
 
 
 def _touch_py(j, tick, mark, dirty, n_d):
@@ -46,35 +183,24 @@ _no_reach = jit.inline(_no_reach_py)
 
 
 @jit.njit
-def reach_steps(ns, na, in0, noise0, pm0, ptr, post, plastic_ptr, plastic_post, active):
+def reach_steps(ints, ptr, post, plastic_ptr, plastic_post, active):
     """(reach, can): (ns, N) int64, for a decision in state s, the fewest steps from a spike of
     neuron j to a spike that the decision reports (N + 1: none); (ns, N) bool, neuron j can
     spike in a decision in state s. A decision reports the PM neurons' spikes
     and, through the eligibility, the spikes of the post-synaptic neurons of plastic synapses
     whose pre-synaptic neuron can spike in state s: one reachable from the state's input
     neuron, its noise neurons or an ``active`` neuron (one updated whatever its input).
-    ``ptr``/``post``: every synapse (fixed and plastic) by pre-synaptic neuron;
-    ``plastic_ptr``/``plastic_post``: the plastic ones. Unreachable: ``_no_reach(N)``."""
+    ``ints``: the network's scalars (:attr:`Graph.ints`); ``ptr``/``post``: every synapse
+    (fixed and plastic) by pre-synaptic neuron; ``plastic_ptr``/``plastic_post``: the plastic
+    ones. Unreachable: ``_no_reach(N)``."""
+    ns, na, pm0 = ints[I_NS], ints[I_NA], ints[I_PM0]
     N = ptr.shape[0] - 1
     out = np.full((ns, N), _no_reach(N), dtype=np.int64)
     can_all = np.zeros((ns, N), dtype=np.bool_)
     stack = np.empty(N, dtype=np.int64)
     for s in range(ns):
         can = can_all[s]
-        n = 0
-        for j in range(N):
-            if active[j] or j == in0 + s or noise0 + s * na <= j < noise0 + (s + 1) * na:
-                can[j] = True
-                stack[n] = j
-                n += 1
-        while n > 0:                              # everything those can make spike
-            n -= 1
-            i = stack[n]
-            for e in range(ptr[i], ptr[i + 1]):
-                if not can[post[e]]:
-                    can[post[e]] = True
-                    stack[n] = post[e]
-                    n += 1
+        _can_spike(s, ints, ptr, post, active, can, stack)
         d = out[s]
         for a in range(na):
             d[pm0 + a] = 0
@@ -94,29 +220,33 @@ def reach_steps(ns, na, in0, noise0, pm0, ptr, post, plastic_ptr, plastic_post, 
 
 
 @jit.njit
-def _check_shapes(st, visits, pos_b, ws, learn, elig, record, raster, action, steps, silent,
-                  pm_spikes):
-    """Every per-network array holds B = len(st) rows (the kernels index them by network)."""
-    B = st.shape[0]
-    if visits.shape[0] != B or pos_b.shape[0] != B:
-        raise ValueError("visits / noise_pos do not hold one row per network")
-    for w in ws:
-        if w.shape[0] != B:
-            raise ValueError("a plastic weight does not hold one row per network")
-    if learn and elig.shape[0] != B:
-        raise ValueError("the eligibility does not hold one row per network")
-    if record and raster.shape[0] != B:
-        raise ValueError("the raster does not hold one row per network")
-    if action.shape[0] != B or steps.shape[0] != B or silent.shape[0] != B \
-            or pm_spikes.shape[0] != B:
-        raise ValueError("an output does not hold one row per network")
+def _can_spike(s, ints, ptr, post, active, can, stack) -> None:
+    """``can`` (N,) bool: the neurons that can spike in a decision in state ``s``: its input
+    neuron, its noise neurons, the ``active`` ones and everything those can make spike
+    (``stack``: (N,) int64 work)."""
+    na, in0, noise0 = ints[I_NA], ints[I_IN0], ints[I_NOISE0]
+    n = 0
+    for j in range(can.shape[0]):
+        if active[j] or j == in0 + s or noise0 + s * na <= j < noise0 + (s + 1) * na:
+            can[j] = True
+            stack[n] = j
+            n += 1
+    while n > 0:
+        n -= 1
+        i = stack[n]
+        for e in range(ptr[i], ptr[i + 1]):
+            if not can[post[e]]:
+                can[post[e]] = True
+                stack[n] = post[e]
+                n += 1
 
 
 @jit.njit
-def _check_rule(n, V, pend, has_pend, last, dop, elig, ws):
+def _check_rule(n, rule: Rule, elig, ws) -> None:
     """The rule's arrays hold n rows."""
-    if V.shape[0] != n or pend.shape[0] != n or has_pend.shape[0] != n or last.shape[0] != n \
-            or dop.shape[0] != n or elig.shape[0] != n:
+    if rule.baseline.shape[0] != n or rule.pending_reward.shape[0] != n \
+            or rule.has_pending.shape[0] != n or rule.last_state.shape[0] != n \
+            or rule.dopamine.shape[0] != n or elig.shape[0] != n:
         raise ValueError("a rule buffer does not hold one row per network")
     for w in ws:
         if w.shape[0] != n:
@@ -124,20 +254,25 @@ def _check_rule(n, V, pend, has_pend, last, dop, elig, ws):
 
 
 @jit.njit
-def _settle_release(rows, nxt, has_next, V, pend, pdisc, has_pend, last, td_k, td, dop, elig,
-                    ws, rule_ints, signs, bounds, rel_k):
-    """TD settlement of ``rows`` (V(s') of ``nxt``, or 0 without ``has_next``), then the
-    release of the TD errors. Returns the number of rows whose ``last`` state is out of range
-    (those are skipped)."""
-    _check_rule(rows.shape[0], V, pend, has_pend, last, dop, elig, ws)
-    if has_next and nxt.shape[0] != rows.shape[0]:
+def _settle_release(rows, nxt, has_next, rule, elig, ws):
+    """TD settlement of ``rows`` (B,) bool (V(s') of the next states ``nxt`` (B,) int64, or 0
+    without ``has_next``), then the release of the TD errors (:func:`_release`). ``rule``: a
+    :class:`Rule`; ``elig`` (B, S) float32 the rule's eligibility; ``ws`` the plastic weights
+    ((B, n_p) float32 per projection). Returns the number of rows whose ``last_state`` is out
+    of range (those are skipped)."""
+    r = Rule(*rule)
+    n = rows.shape[0]
+    _check_rule(n, r, elig, ws)
+    if has_next and nxt.shape[0] != n:
         raise ValueError("the next states do not hold one row per network")
-    if pdisc.shape[0] != rows.shape[0]:
+    if r.pending_discount.shape[0] != n:
         raise ValueError("pending_discount does not hold one row per network")
+    V, last = r.baseline, r.last_state
     ns = V.shape[1]
-    one_minus_g, rate = td_k[0], td_k[2]
+    one_minus_g, rate = r.td[TD_ONE_MINUS_GAMMA], r.td[TD_CRITIC_RATE]
+    td = np.empty(n, dtype=np.float32)
     bad = 0
-    for b in range(rows.shape[0]):
+    for b in range(n):
         td[b] = 0
         if not rows[b]:
             continue
@@ -150,34 +285,37 @@ def _settle_release(rows, nxt, has_next, V, pend, pdisc, has_pend, last, td_k, t
         v_next = np.float32(0.0)
         if has_next:
             v_next = V[b, min(max(nxt[b], 0), ns - 1)]
-        err = _td_error(pend[b], v, v_next, one_minus_g, pdisc[b])
+        err = _td_error(r.pending_reward[b], v, v_next, one_minus_g, r.pending_discount[b])
         V[b, ls] = _critic_step(v, err, rate)
-        has_pend[b] = False
+        r.has_pending[b] = False
         td[b] = err
-    _release(rows, td, dop, elig, ws, rule_ints, signs, bounds, rel_k)
+    _release(rows, td, r, elig, ws)
     return bad
 
 
 @jit.njit
-def _release(rows, rel, dop, elig, ws, rule_ints, signs, bounds, rel_k):
-    """Dopamine ``rel`` into ``rows`` and the bounded weight change of every plastic
-    projection (``rule_ints[p]``: its offset and size in ``elig``)."""
-    if rel.shape[0] != rows.shape[0] or dop.shape[0] != rows.shape[0] \
-            or elig.shape[0] != rows.shape[0]:
+def _release(rows, rel, rule, elig, ws) -> None:
+    """Dopamine ``rel`` (B,) float32 into ``rows`` (B,) bool and the bounded weight change of
+    every plastic projection (``rule``: a :class:`Rule`, whose ``proj`` gives each
+    projection's offset and size in ``elig`` (B, S) float32; ``ws``: the plastic weights)."""
+    r = Rule(*rule)
+    n = rows.shape[0]
+    dop = r.dopamine
+    if rel.shape[0] != n or dop.shape[0] != n or elig.shape[0] != n:
         raise ValueError("the release does not hold one row per network")
     for w in ws:
-        if w.shape[0] != rows.shape[0]:
+        if w.shape[0] != n:
             raise ValueError("a plastic weight does not hold one row per network")
-    lr, decay = rel_k[0], rel_k[1]
-    for b in range(rows.shape[0]):
+    lr, decay = r.release[REL_LEARNING_RATE], r.release[REL_DOPAMINE_DECAY]
+    for b in range(n):
         if not rows[b]:
             continue
         dd = _dopamine_step(dop[b], rel[b], decay)
         dop[b] = dd
-        for p in range(rule_ints.shape[0]):
-            off, n = rule_ints[p, 0], rule_ints[p, 1]
+        for p in range(r.proj.shape[0]):
+            off, size = r.proj[p, 0], r.proj[p, 1]
             w = ws[p]
-            sign, lo, hi = signs[p], bounds[p, 0], bounds[p, 1]
-            for q in range(n):
+            sign, lo, hi = r.signs[p], r.bounds[p, 0], r.bounds[p, 1]
+            for q in range(size):
                 x = _weight_step(w[b, q], elig[b, off + q], dd, lr, sign)
                 w[b, q] = min(max(x, lo), hi)
