@@ -45,6 +45,10 @@ else:  # without numba the kernels are plain Python (the callers use the NumPy t
     def to_fixed_tuple(array: np.ndarray, length: int) -> tuple[float, ...]:
         return tuple(array[:length])
 
+Floats = tuple[float, ...]
+"""A constants vector as a tuple of floats (``to_fixed_tuple``): the plant tuple ``k``
+(``PC_*``), the observer tuple ``o`` (``OC_*``)."""
+
 MAP_WAVES = 4
 """Plane waves of the friction map (see :class:`snnctl.physics.plant.FrictionMap`)."""
 
@@ -147,7 +151,7 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 
 @njit
-def _map_friction(x: float, y: float, k) -> float:
+def _map_friction(x: float, y: float, k: Floats) -> float:
     """Speed removed by rolling resistance this sub-step at (x, y) under the friction map:
     mu_r*(1 + A*f(x, y))*g*dt, f the mean of the map's plane waves."""
     total = 0.0
@@ -158,7 +162,7 @@ def _map_friction(x: float, y: float, k) -> float:
 
 
 @njit
-def _drive(alpha: float, k) -> float:
+def _drive(alpha: float, k: Floats) -> float:
     """Velocity change per sub-step of the plate angle ``alpha`` (rad)."""
     if k[PC_NONLINEAR] != 0.0:
         return math.sin(alpha) * k[PC_DRIVE_GAIN]
@@ -192,7 +196,8 @@ class Servo(NamedTuple):
 
 
 @njit
-def _axis_substep(i: int, t0: float, friction: float, axis: Axis, servo: Servo, k) -> Axis:
+def _axis_substep(i: int, t0: float, friction: float, axis: Axis, servo: Servo,
+                  k: Floats) -> Axis:
     """Physics sub-step ``i`` of one axis of a period that started at ``t0`` s, with the speed
     ``friction`` removed by rolling resistance (m/s): servo move, drive, viscous loss,
     centripetal term, rolling resistance, position, wall."""
@@ -221,7 +226,7 @@ def _axis_substep(i: int, t0: float, friction: float, axis: Axis, servo: Servo, 
 
 
 @njit
-def _axis_start(k, a: int, x: float, v: float, tilt: float, cmd: float,
+def _axis_start(k: Floats, a: int, x: float, v: float, tilt: float, cmd: float,
                 phase: float) -> tuple[Axis, Servo]:
     """Axis ``a`` (0: x, 1: y) at the start of a period: position ``x`` m, velocity ``v`` m/s
     (the period's kick included), servo angle ``tilt`` rad, applied command ``cmd`` rad,
@@ -234,7 +239,8 @@ def _axis_start(k, a: int, x: float, v: float, tilt: float, cmd: float,
 
 
 @njit
-def plate_period(k, ax: Axis, sx: Servo, ay: Axis, sy: Servo, t0: float) -> tuple[Axis, Axis]:
+def plate_period(k: Floats, ax: Axis, sx: Servo, ay: Axis, sy: Servo,
+                 t0: float) -> tuple[Axis, Axis]:
     """One control period of one plate that has not failed, from its axes ``ax``, ``ay`` and
     their servos ``sx``, ``sy`` (:func:`_axis_start`) at time ``t0`` s; ``k`` the plant tuple.
     Returns the two axes at the end of the period."""
@@ -248,7 +254,7 @@ def plate_period(k, ax: Axis, sx: Servo, ay: Axis, sy: Servo, t0: float) -> tupl
 
 
 @njit
-def measure_axis(k, x: float, normal: float) -> float:
+def measure_axis(k: Floats, x: float, normal: float) -> float:
     """Touch-screen reading of one axis: ``x`` + std * ``normal``, rounded to the
     quantisation step (half to even, as ``np.round``)."""
     if k[PC_NOISE_STD] > 0.0:
@@ -270,7 +276,8 @@ class Estimate(NamedTuple):
 
 
 @njit
-def observe_axis(o, started: bool, e: Estimate, z: float, applied: float) -> Estimate:
+def observe_axis(o: Floats, started: bool, e: Estimate, z: float,
+                 applied: float) -> Estimate:
     """Observer update of one axis's estimate ``e`` with the measured position ``z`` (m) and
     the command ``applied`` (rad) leaving the observer's delay line; ``o`` the observer
     tuple. Returns the new estimate."""
@@ -399,7 +406,7 @@ and each phase runs over a chunk's plates, so no array is handed to a function p
 
 
 @njit
-def clip_rows(lo, hi, limit: float, cmd, cmd_out) -> None:
+def clip_rows(lo: int, hi: int, limit: float, cmd: np.ndarray, cmd_out: np.ndarray) -> None:
     """Rows lo..hi of ``cmd`` (B, 2) clipped to +-``limit`` into ``cmd_out``."""
     for b in range(lo, hi):
         cmd_out[b, 0] = _clip(cmd[b, 0], -limit, limit)
@@ -407,7 +414,8 @@ def clip_rows(lo, hi, limit: float, cmd, cmd_out) -> None:
 
 
 @njit
-def shift_rows(lo, hi, queue, cmd, queue_out, applied_out) -> None:
+def shift_rows(lo: int, hi: int, queue: np.ndarray, cmd: np.ndarray, queue_out: np.ndarray,
+               applied_out: np.ndarray) -> None:
     """Delay lines of rows lo..hi: the oldest command of ``queue`` (B, delay, 2) leaves to
     ``applied_out`` (B, 2) (it applies now) and ``cmd`` (B, 2) enters at the back of
     ``queue_out``; without delay ``cmd`` applies at once."""
@@ -424,7 +432,8 @@ def shift_rows(lo, hi, queue, cmd, queue_out, applied_out) -> None:
 
 
 @njit
-def advance_rows(lo, hi, k, s: PlantArrays, kick, out: PlantArrays) -> None:
+def advance_rows(lo: int, hi: int, k: Floats, s: PlantArrays, kick: np.ndarray,
+                 out: PlantArrays) -> None:
     """The plant step of rows lo..hi (:func:`plate_period`): reads the state ``s``, the
     command applied this period (``out.applied_cmd_rad``, written before) and the kick
     (B, 2), writes the rows of ``out``. A failed plate keeps its last state."""
@@ -452,7 +461,8 @@ def advance_rows(lo, hi, k, s: PlantArrays, kick, out: PlantArrays) -> None:
 
 
 @njit
-def measure_rows(lo, hi, k, pos, normal, out) -> None:
+def measure_rows(lo: int, hi: int, k: Floats, pos: np.ndarray, normal: np.ndarray,
+                 out: np.ndarray) -> None:
     """:func:`measure_axis` of rows lo..hi: ``pos``, ``normal``, ``out`` (B, 2)."""
     for b in range(lo, hi):
         out[b, 0] = measure_axis(k, pos[b, 0], normal[b, 0])
@@ -460,7 +470,8 @@ def measure_rows(lo, hi, k, pos, normal, out) -> None:
 
 
 @njit
-def observe_rows(lo, hi, o, s: ObserverArrays, z, applied, out: ObserverArrays) -> None:
+def observe_rows(lo: int, hi: int, o: Floats, s: ObserverArrays, z: np.ndarray,
+                 applied: np.ndarray, out: ObserverArrays) -> None:
     """:func:`observe_axis` of rows lo..hi: the estimates and ``started`` of ``s`` into
     ``out`` (its queue is not written here), with the measured position ``z`` and the
     command leaving the observer's delay line ``applied`` (B, 2)."""
@@ -474,7 +485,8 @@ def observe_rows(lo, hi, o, s: ObserverArrays, z, applied, out: ObserverArrays) 
 
 
 @njit
-def take_rows(lo, hi, active, noise: NoiseArrays, kick, normal) -> None:
+def take_rows(lo: int, hi: int, active: np.ndarray, noise: NoiseArrays, kick: np.ndarray,
+              normal: np.ndarray) -> None:
     """Rows lo..hi's draws of this period from their buffers (``noise``, whose entry
     advances) into ``kick``, ``normal`` (B, 2); a plate outside ``active`` (B,) draws nothing
     and gets zeros. The caller refills exhausted buffers first (an exhausted index reads the
@@ -520,7 +532,8 @@ def _rows_of(chunk: int, n: int) -> tuple[int, int]:
 # The threaded one hands its (unsigned) prange index on as int64, so that both call the same
 # compiled chunk functions.
 @njit
-def _plant_chunk(chunk, k, s: PlantArrays, cmd, kick, clipped, out: PlantArrays) -> None:
+def _plant_chunk(chunk: int, k: Floats, s: PlantArrays, cmd: np.ndarray, kick: np.ndarray,
+                 clipped: np.ndarray, out: PlantArrays) -> None:
     """The plant step of one chunk of plates: the command ``cmd`` (B, 2) clipped to
     +-max_tilt (into ``clipped``), the servo's delay line, then :func:`advance_rows`."""
     lo, hi = _rows_of(chunk, s.pos_m.shape[0])
@@ -530,7 +543,8 @@ def _plant_chunk(chunk, k, s: PlantArrays, cmd, kick, clipped, out: PlantArrays)
 
 
 @njit
-def plant_serial(state: PlantArrays, cmd, kick, c, out: PlantArrays) -> None:
+def plant_serial(state: PlantArrays, cmd: np.ndarray, kick: np.ndarray, c: np.ndarray,
+                 out: PlantArrays) -> None:
     """The plant step of a batch (:func:`_plant_chunk`), one chunk after the other: the state
     ``state``, the command and the kick (B, 2), the plant vector ``c``; writes ``out`` (its
     ``vib_phase_rad`` excepted)."""
@@ -542,7 +556,8 @@ def plant_serial(state: PlantArrays, cmd, kick, c, out: PlantArrays) -> None:
 
 
 @njit(parallel=True)
-def plant_parallel(state: PlantArrays, cmd, kick, c, out: PlantArrays) -> None:
+def plant_parallel(state: PlantArrays, cmd: np.ndarray, kick: np.ndarray, c: np.ndarray,
+                   out: PlantArrays) -> None:
     """:func:`plant_serial` with its chunks split over numba's threads (the same numbers;
     the threaded loop names its arguments inside, see :func:`batch_parallel`)."""
     k = to_fixed_tuple(c, PC_SIZE)
@@ -554,13 +569,14 @@ def plant_parallel(state: PlantArrays, cmd, kick, c, out: PlantArrays) -> None:
 
 
 @njit
-def measure_batch(pos, normal, c, out) -> None:
+def measure_batch(pos: np.ndarray, normal: np.ndarray, c: np.ndarray, out: np.ndarray) -> None:
     """The sensor of every plate: ``pos``, ``normal``, ``out`` (B, 2)."""
     measure_rows(FIRST_ROW, pos.shape[0], to_fixed_tuple(c, PC_SIZE), pos, normal, out)
 
 
 @njit
-def observe_batch(state: ObserverArrays, z, cmd, oc, out: ObserverArrays) -> None:
+def observe_batch(state: ObserverArrays, z: np.ndarray, cmd: np.ndarray, oc: np.ndarray,
+                  out: ObserverArrays) -> None:
     """The observer update of every plate: the state ``state``, the measured position ``z``
     and the command ``cmd`` (B, 2) (clipped to +-max_tilt), the observer vector ``oc``;
     writes ``out``."""
@@ -574,7 +590,8 @@ def observe_batch(state: ObserverArrays, z, cmd, oc, out: ObserverArrays) -> Non
 
 
 @njit
-def take_noise_batch(active, index, kick_buf, meas_buf, kick, normal) -> None:
+def take_noise_batch(active: np.ndarray, index: np.ndarray, kick_buf: np.ndarray,
+                     meas_buf: np.ndarray, kick: np.ndarray, normal: np.ndarray) -> None:
     """The period's draws of every plate (:func:`take_rows`)."""
     take_rows(FIRST_ROW, index.shape[0], active, NoiseArrays(index, kick_buf, meas_buf), kick,
               normal)
@@ -639,7 +656,8 @@ def _batch_ready(p: Period) -> int:
 
 
 @njit
-def _batch_chunk(chunk, k, o, p: Period, work: Scratch, out: Outcome) -> None:
+def _batch_chunk(chunk: int, k: Floats, o: Floats, p: Period, work: Scratch,
+                 out: Outcome) -> None:
     """One control period of one chunk of plates (``k``, ``o``: the plant and observer
     tuples): the period's noise (:func:`take_rows`), the command clipped to +-max_tilt (into
     ``out.readings.cmd``), the plant (:func:`shift_rows`, :func:`advance_rows`), the sensor

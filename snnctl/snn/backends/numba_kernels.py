@@ -161,7 +161,7 @@ class Rule(NamedTuple):
     """(2,) float32 release constants, named by the ``REL_*`` indices."""
 
 
-def _touch_py(j, tick, mark, dirty, n_d):
+def _touch_py(j: int, tick: int, mark: np.ndarray, dirty: np.ndarray, n_d: int) -> int:
     """Put neuron ``j`` on this step's list of neurons to update (``dirty[:n_d]``), once per
     step (``mark[j] == tick``); returns the list's new length."""
     if mark[j] != tick:
@@ -174,7 +174,7 @@ def _touch_py(j, tick, mark, dirty, n_d):
 _touch = jit.inline(_touch_py)
 
 
-def _no_reach_py(n_neurons):
+def _no_reach_py(n_neurons: int) -> int:
     """The reach of a neuron whose spikes reach no reported neuron (more than any path)."""
     return n_neurons + 1
 
@@ -183,7 +183,8 @@ _no_reach = jit.inline(_no_reach_py)
 
 
 @jit.njit
-def reach_steps(ints, ptr, post, plastic_ptr, plastic_post, active):
+def reach_steps(ints: np.ndarray, ptr: np.ndarray, post: np.ndarray, plastic_ptr: np.ndarray,
+                plastic_post: np.ndarray, active: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(reach, can): (ns, N) int64, for a decision in state s, the fewest steps from a spike of
     neuron j to a spike that the decision reports (N + 1: none); (ns, N) bool, neuron j can
     spike in a decision in state s. A decision reports the PM neurons' spikes
@@ -220,7 +221,8 @@ def reach_steps(ints, ptr, post, plastic_ptr, plastic_post, active):
 
 
 @jit.njit
-def _can_spike(s, ints, ptr, post, active, can, stack) -> None:
+def _can_spike(s: int, ints: np.ndarray, ptr: np.ndarray, post: np.ndarray, active: np.ndarray,
+               can: np.ndarray, stack: np.ndarray) -> None:
     """``can`` (N,) bool: the neurons that can spike in a decision in state ``s``: its input
     neuron, its noise neurons, the ``active`` ones and everything those can make spike
     (``stack``: (N,) int64 work)."""
@@ -242,7 +244,7 @@ def _can_spike(s, ints, ptr, post, active, can, stack) -> None:
 
 
 @jit.njit
-def _check_rule(n, rule: Rule, elig, ws) -> None:
+def _check_rule(n: int, rule: Rule, elig: np.ndarray, ws: tuple[np.ndarray, ...]) -> None:
     """The rule's arrays hold n rows."""
     if rule.baseline.shape[0] != n or rule.pending_reward.shape[0] != n \
             or rule.has_pending.shape[0] != n or rule.last_state.shape[0] != n \
@@ -254,7 +256,8 @@ def _check_rule(n, rule: Rule, elig, ws) -> None:
 
 
 @jit.njit
-def _settle_release(rows, nxt, has_next, rule, elig, ws):
+def _settle_release(rows: np.ndarray, nxt: np.ndarray, has_next: bool, rule: Rule,
+                    elig: np.ndarray, ws: tuple[np.ndarray, ...]) -> int:
     """TD settlement of ``rows`` (B,) bool (V(s') of the next states ``nxt`` (B,) int64, or 0
     without ``has_next``), then the release of the TD errors (:func:`_release`). ``rule``: a
     :class:`Rule`; ``elig`` (B, S) float32 the rule's eligibility; ``ws`` the plastic weights
@@ -294,7 +297,8 @@ def _settle_release(rows, nxt, has_next, rule, elig, ws):
 
 
 @jit.njit
-def _release(rows, rel, rule, elig, ws) -> None:
+def _release(rows: np.ndarray, rel: np.ndarray, rule: Rule, elig: np.ndarray,
+             ws: tuple[np.ndarray, ...]) -> None:
     """Dopamine ``rel`` (B,) float32 into ``rows`` (B,) bool and the bounded weight change of
     every plastic projection (``rule``: a :class:`Rule`, whose ``proj`` gives each
     projection's offset and size in ``elig`` (B, S) float32; ``ws``: the plastic weights)."""

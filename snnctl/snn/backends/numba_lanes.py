@@ -104,7 +104,7 @@ class Inputs(NamedTuple):
     """(B,) int64 position in the noise table (a decision advances it by its window)."""
     table: np.ndarray
     """(SIZE,) float32 the noise table (standard normals, read cyclically)."""
-    weights: tuple
+    weights: tuple[np.ndarray, ...]
     """The plastic weights, (B, n_p) float32 per projection."""
     input_current: float
     """Current into the state's input neuron."""
@@ -114,12 +114,6 @@ class Inputs(NamedTuple):
     """Their std before the visit decay."""
     half_visits: float
     """Visits at which the std has fallen to 1/sqrt(2) of it."""
-
-
-_WEIGHTS = Inputs._fields.index("weights")
-"""Position of the weights in :class:`Inputs`."""
-_AFTER_WEIGHTS = _WEIGHTS + 1
-"""Position of the field after them."""
 
 
 class Learning(NamedTuple):
@@ -283,7 +277,7 @@ class Chunk(NamedTuple):
 
 
 @jit.njit
-def lane_chunks(st, ns, n_parts):
+def lane_chunks(st: np.ndarray, ns: int, n_parts: int) -> Chunks:
     """The batch cut into ``n_parts`` contiguous parts (a thread's work: it writes only its
     own networks' rows), each part's networks sorted by state (stable), as :class:`Chunks`:
     chunk c (``order[starts[c]:starts[c + 1]]``) is the networks of one part in one state,
@@ -762,7 +756,7 @@ def _run_chunk(k: Chunk, tick: int, call: Call, w: Work) -> int:
 
 
 @jit.njit
-def decide_chunks(c0, c1, chunks: Chunks, call: Call, lanes: int) -> None:
+def decide_chunks(c0: int, c1: int, chunks: Chunks, call: Call, lanes: int) -> None:
     """Decisions of the networks of chunks c0..c1-1 on ``lanes`` lanes (see the module
     docstring)."""
     w = _work(call, lanes)
@@ -803,14 +797,15 @@ def _settle_first(settle: bool, rule: Rule, call: Call) -> int:
 
 
 @jit.njit
-def _named(graph, inputs, learning, outputs) -> Call:
+def _named(graph: Graph, inputs: Inputs, learning: Learning, outputs: Outputs) -> Call:
     """The kernels' arguments (plain tuples of their fields, or the named tuples) as a
     :class:`Call`."""
     return Call(Graph(*graph), Inputs(*inputs), Learning(*learning), Outputs(*outputs))
 
 
 @jit.njit
-def decide(settle, rule, graph, inputs, learning, outputs, lanes):
+def decide(settle: bool, rule: Rule, graph: Graph, inputs: Inputs, learning: Learning,
+           outputs: Outputs, lanes: int) -> int:
     """Every network's decision, on this thread, the networks of each state on ``lanes``
     lanes; first, when ``settle``, the TD settlement of ``rule`` (a
     :class:`~.numba_kernels.Rule`, see :func:`_settle_first`). ``graph``, ``inputs``,
@@ -830,12 +825,13 @@ def decide(settle, rule, graph, inputs, learning, outputs, lanes):
 
 
 @jit.njit(parallel=True)
-def decide_parallel(n_parts, settle, rule, graph, inputs, learning, outputs, lanes):
+def decide_parallel(n_parts: int, settle: bool, rule: Rule, graph: Graph, inputs: Inputs,
+                    learning: Learning, outputs: Outputs, lanes: int) -> int:
     """:func:`decide` over numba's threads: ``n_parts`` contiguous parts of the batch (see
     :func:`lane_chunks`), one work item each (the settlement runs first, on one thread).
 
     The threaded loop names its arguments inside: numba hands it no named tuple made
-    elsewhere, nor a tuple inside a tuple (so the weights cross it on their own)."""
+    elsewhere, nor a tuple inside a tuple (so the inputs cross it field by field)."""
     call = _named(graph, inputs, learning, outputs)
     _check_shapes(call)
     bad = _settle_first(settle, Rule(*rule), call)
@@ -843,8 +839,9 @@ def decide_parallel(n_parts, settle, rule, graph, inputs, learning, outputs, lan
         return bad
     order, starts, parts = lane_chunks(call.inputs.state, call.graph.reach.shape[0], n_parts)
     L = min(lanes, call.inputs.state.shape[0])
-    head, weights, tail = inputs[:_WEIGHTS], inputs[_WEIGHTS], inputs[_AFTER_WEIGHTS:]
+    state, visits, noise_pos, table, weights, current, explore, std, half = inputs
     for k in jit.prange(parts.shape[0] - 1):
+        flat = Inputs(state, visits, noise_pos, table, weights, current, explore, std, half)
         decide_chunks(parts[k], parts[k + 1], Chunks(order, starts, parts),
-                      _named(graph, head + (weights,) + tail, learning, outputs), L)
+                      _named(graph, flat, learning, outputs), L)
     return 0
