@@ -39,8 +39,8 @@ neurons to update are listed (:func:`_mark_dirty`), the previous step's spikes a
 (:func:`_stdp`), this step's spikes become the next step's arrivals (:func:`_shift_spikes`),
 and the lanes whose decision is over write their outcome and go back to rest
 (:func:`_finish_lanes`). The per-call work arrays are a :class:`Work` (:class:`Lanes`,
-:class:`Lists`). Every step helper is inlined into the kernel (``jit.inline``): the compiled
-loop is the one it was before the steps had names.
+:class:`Lists`). Every step helper is inlined into :func:`_run_chunk` (``jit.inline``), which
+counts no references (see there why).
 """
 
 from __future__ import annotations
@@ -382,28 +382,31 @@ def _fill_lanes(k: Chunk, nxt: int, n_alive: int, call: Call, lanes: Lanes,
     visit, noise position, counters and plastic weights. Returns (nxt, n_alive)."""
     g, inp = call.graph, call.inputs
     na, T, SIZE = g.ints[I_NA], g.ints[I_T], inp.table.shape[0]
-    s, visits, pos_b, ws = k.s, inp.visits, inp.noise_pos, inp.weights
-    p_ptr, p_sign, p_proj, p_k = g.p_ptr, g.p_sign, g.p_proj, g.p_k
-    for q in range(k.nl):
-        if lanes.alive[q] or nxt >= k.a1:
+    s, a1, nl, n_pre, order = k.s, k.a1, k.nl, k.n_pre, k.order
+    visits, pos_b, ws = inp.visits, inp.noise_pos, inp.weights
+    explore, std, half = inp.explore, inp.explore_std, inp.half_visits
+    p_ptr, p_sign, p_proj, p_k, pre_list = g.p_ptr, g.p_sign, g.p_proj, g.p_k, lists.pre
+    alive, net, sigma, pos, t_of = lanes.alive, lanes.net, lanes.sigma, lanes.pos, lanes.t_of
+    at, first, end, counts, pw = lanes.at, lanes.first, lanes.end, lanes.counts, lanes.pw
+    for q in range(nl):
+        if alive[q] or nxt >= a1:
             continue
-        b = k.order[nxt]
+        b = order[nxt]
         nxt += 1
         sig = 0.0
-        if inp.explore:
-            sig = np.float64(np.float32(inp.explore_std / math.sqrt(
-                1.0 + np.float64(visits[b, s]) / inp.half_visits)))
+        if explore:
+            sig = np.float64(np.float32(std / math.sqrt(1.0 + np.float64(visits[b, s]) / half)))
         visits[b, s] += 1
-        lanes.net[q], lanes.sigma[q], lanes.pos[q], lanes.t_of[q] = b, sig, pos_b[b], 0
-        lanes.at[q] = pos_b[b] % SIZE
-        lanes.alive[q], lanes.first[q], lanes.end[q] = True, -1, T
+        net[q], sigma[q], pos[q], t_of[q] = b, sig, pos_b[b], 0
+        at[q] = pos_b[b] % SIZE
+        alive[q], first[q], end[q] = True, -1, T
         n_alive += 1
         for a in range(na):
-            lanes.counts[a, q] = 0
-        for r in range(k.n_pre):
-            i = lists.pre[r]
+            counts[a, q] = 0
+        for r in range(n_pre):
+            i = pre_list[r]
             for e in range(p_ptr[i], p_ptr[i + 1]):
-                lanes.pw[e, q] = p_sign[e] * np.float64(ws[p_proj[e]][b, p_k[e]])
+                pw[e, q] = p_sign[e] * np.float64(ws[p_proj[e]][b, p_k[e]])
     return nxt, n_alive
 
 
@@ -413,12 +416,13 @@ def _steps_left(k: Chunk, call: Call, lanes: Lanes) -> int:
     spikes are recorded, -1 without a network); returns the most in any lane."""
     never = _no_reach(call.graph.bias.shape[0])
     record = call.outputs.record
+    alive, end, t_of, lefts = lanes.alive, lanes.end, lanes.t_of, lanes.lefts
     left = -1
     for q in range(k.nl):
         lq = -1
-        if lanes.alive[q]:
-            lq = never if record else lanes.end[q] - 1 - lanes.t_of[q]
-        lanes.lefts[q] = lq
+        if alive[q]:
+            lq = never if record else end[q] - 1 - t_of[q]
+        lefts[q] = lq
         left = max(left, lq)
     return left
 
@@ -430,11 +434,12 @@ def _mark_dirty(k: Chunk, tick: int, left: int, n_off: int, call: Call, w: Work)
     that no longer reaches one goes to rest in every lane), the input and noise neurons.
     Returns the list's length."""
     g, v, lists = call.graph, w.lanes.v, w.lists
-    rs, mark, dirty, off_list = k.reach, lists.mark, lists.dirty, lists.off
+    rs, mark, dirty, off_list, always = k.reach, lists.mark, lists.dirty, lists.off, g.always
+    nl, in_col, noise0 = k.nl, k.in_col, k.noise0
     v_rest = g.lif[LIF_REST]
     n_d = 0
-    for r in range(g.always.shape[0]):
-        j = g.always[r]
+    for r in range(always.shape[0]):
+        j = always[r]
         if rs[j] <= left:
             n_d = _touch(j, tick, mark, dirty, n_d)
     for r in range(n_off):
@@ -442,11 +447,11 @@ def _mark_dirty(k: Chunk, tick: int, left: int, n_off: int, call: Call, w: Work)
         if rs[j] <= left:
             n_d = _touch(j, tick, mark, dirty, n_d)
         else:
-            for q in range(k.nl):
+            for q in range(nl):
                 v[j, q] = v_rest                      # left out from now on: at rest
     extra = g.ints[I_NA] if call.inputs.explore else 0
     for r in range(-1, extra):
-        j = k.in_col if r < 0 else k.noise0 + r
+        j = in_col if r < 0 else noise0 + r
         if rs[j] <= left:
             n_d = _touch(j, tick, mark, dirty, n_d)
     return n_d
@@ -459,13 +464,13 @@ def _deliver(k: Chunk, tick: int, n_d: int, n_prev: int, g: Graph, w: Work) -> i
     reach a reported neuron in that lane, and the targets are listed. Returns the list's
     length."""
     lanes, lists = w.lanes, w.lists
-    rs, prev, lefts, syn, pw = k.reach, lanes.prev, lanes.lefts, lanes.syn, lanes.pw
-    mark, dirty = lists.mark, lists.dirty
+    rs, nl, prev, lefts, syn, pw = k.reach, k.nl, lanes.prev, lanes.lefts, lanes.syn, lanes.pw
+    mark, dirty, prev_list, pre_on = lists.mark, lists.dirty, lists.prev, lists.pre_on
     f_ptr, f_post, f_w, p_ptr, p_post = g.f_ptr, g.f_post, g.f_w, g.p_ptr, g.p_post
     for r in range(n_prev):
-        i = lists.prev[r]
+        i = prev_list[r]
         left_i = -1                                   # the most steps left where i spiked
-        for q in range(k.nl):
+        for q in range(nl):
             if prev[i, q] != 0:
                 left_i = max(left_i, lefts[q])
         for e in range(f_ptr[i], f_ptr[i + 1]):
@@ -474,7 +479,7 @@ def _deliver(k: Chunk, tick: int, n_d: int, n_prev: int, g: Graph, w: Work) -> i
             if r_j <= left_i:
                 w64 = f_w[e]
                 got = False
-                for q in range(k.nl):
+                for q in range(nl):
                     hit = prev[i, q] != 0 and r_j <= lefts[q]
                     syn[j, q] += w64 if hit else 0.0
                     got |= hit
@@ -485,13 +490,13 @@ def _deliver(k: Chunk, tick: int, n_d: int, n_prev: int, g: Graph, w: Work) -> i
             r_j = rs[j]
             if r_j <= left_i:
                 got = False
-                for q in range(k.nl):
+                for q in range(nl):
                     hit = prev[i, q] != 0 and r_j <= lefts[q]
                     syn[j, q] += pw[e, q] if hit else 0.0
                     got |= hit
                 if got:
                     n_d = _touch(j, tick, mark, dirty, n_d)
-        lists.pre_on[i] = True
+        pre_on[i] = True
     return n_d
 
 
@@ -500,11 +505,12 @@ def _draw_noise(k: Chunk, na: int, table: np.ndarray, lanes: Lanes) -> None:
     """This step's noise currents of each lane: ``table[(pos + t na + a) % SIZE]`` times its
     std."""
     SIZE = table.shape[0]
+    nl, at, noise, sigma = k.nl, lanes.at, lanes.noise, lanes.sigma
     for a in range(na):
-        for q in range(k.nl):
-            i = lanes.at[q] + a
+        for q in range(nl):
+            i = at[q] + a
             i = i - SIZE if i >= SIZE else i
-            lanes.noise[a, q] = np.float64(table[i]) * lanes.sigma[q]
+            noise[a, q] = np.float64(table[i]) * sigma[q]
 
 
 @jit.inline
@@ -519,19 +525,22 @@ def _update(k: Chunk, n_d: int, call: Call, w: Work) -> tuple[int, int]:
     thr, v_reset, v_floor = lif[LIF_THRESHOLD], lif[LIF_RESET], lif[LIF_FLOOR]
     has_floor, na, explore = ints[I_HAS_FLOOR] != 0, ints[I_NA], inp.explore
     v, now, syn, noise, lefts = lanes.v, lanes.now, lanes.syn, lanes.noise, lanes.lefts
+    bias, dirty, off_list, now_list = g.bias, lists.dirty, lists.off, lists.now
+    nl, rs, in_col, noise0, input_cur = k.nl, k.reach, k.in_col, k.noise0, inp.input_current
+    record, raster, net, t_of = out.record, out.raster, lanes.net, lanes.t_of
     zero32 = np.float32(0.0)
     n_now = 0
     n_off = 0
     for r in range(n_d):
-        j = lists.dirty[r]
-        c_j = g.bias[j]
-        if j == k.in_col:
-            c_j = c_j + inp.input_current
-        a_n = j - k.noise0 if explore and k.noise0 <= j < k.noise0 + na else -1
-        r_j = k.reach[j]
+        j = dirty[r]
+        c_j = bias[j]
+        if j == in_col:
+            c_j = c_j + input_cur
+        a_n = j - noise0 if explore and noise0 <= j < noise0 + na else -1
+        r_j = rs[j]
         any_f = False
         any_off = False
-        for q in range(k.nl):
+        for q in range(nl):
             c_q = c_j + noise[a_n, q] if a_n >= 0 else c_j
             cur = np.float32(c_q + syn[j, q])
             syn[j, q] = 0.0
@@ -549,15 +558,15 @@ def _update(k: Chunk, n_d: int, call: Call, w: Work) -> tuple[int, int]:
             any_f |= fired
             any_off |= vn != 0
         if any_off:
-            lists.off[n_off] = j
+            off_list[n_off] = j
             n_off += 1
         if any_f:
-            lists.now[n_now] = j
+            now_list[n_now] = j
             n_now += 1
-            if out.record:
-                for q in range(k.nl):
+            if record:
+                for q in range(nl):
                     if now[j, q] != 0:
-                        out.raster[lanes.net[q], lanes.t_of[q], j] = True
+                        raster[net[q], t_of[q], j] = True
     return n_now, n_off
 
 
@@ -567,20 +576,21 @@ def _readout(k: Chunk, ints: np.ndarray, lanes: Lanes) -> None:
     with one fixes the candidates and ends the decision ``feedback`` steps later."""
     na, pm0, T, fb = ints[I_NA], ints[I_PM0], ints[I_T], ints[I_FB]
     count = ints[I_COUNT] != 0
-    now, first = lanes.now, lanes.first
+    now, first, alive, counts = lanes.now, lanes.first, lanes.alive, lanes.counts
+    cand, end, t_of = lanes.cand, lanes.end, lanes.t_of
     for q in range(k.nl):
-        if not lanes.alive[q]:
+        if not alive[q]:
             continue
         any_pm = False
         for a in range(na):
             if now[pm0 + a, q] != 0:
-                lanes.counts[a, q] += 1
+                counts[a, q] += 1
                 any_pm = True
         if not count and first[q] < 0 and any_pm:
-            first[q] = lanes.t_of[q]
+            first[q] = t_of[q]
             for a in range(na):
-                lanes.cand[a, q] = now[pm0 + a, q] != 0
-            lanes.end[q] = min(lanes.t_of[q] + 1 + fb, T)
+                cand[a, q] = now[pm0 + a, q] != 0
+            end[q] = min(t_of[q] + 1 + fb, T)
 
 
 @jit.inline
@@ -592,23 +602,25 @@ def _stdp(k: Chunk, g: Graph, trace: np.ndarray, w: Work) -> None:
     a_plus, a_minus = trace[TRACE_A_PLUS], trace[TRACE_A_MINUS]
     alive, prev, now, x_pre, x_post, d = (lanes.alive, lanes.prev, lanes.now, lanes.x_pre,
                                           lanes.x_post, lanes.d)
+    nl, pre_list, pre_on, post_list = k.nl, lists.pre, lists.pre_on, lists.post
+    p_ptr, p_post = g.p_ptr, g.p_post
     for r in range(k.n_pre):
-        i = lists.pre[r]
-        if not lists.pre_on[i]:
+        i = pre_list[r]
+        if not pre_on[i]:
             continue
-        for q in range(k.nl):
+        for q in range(nl):
             if alive[q]:
                 x_pre[i, q] = _trace_step(x_pre[i, q], prev[i, q], g_pre)
-        for e in range(g.p_ptr[i], g.p_ptr[i + 1]):
-            j = g.p_post[e]
-            for q in range(k.nl):
+        for e in range(p_ptr[i], p_ptr[i + 1]):
+            j = p_post[e]
+            for q in range(nl):
                 if alive[q]:
                     stdp = _stdp_term(x_pre[i, q], now[j, q], prev[i, q], x_post[j, q],
                                       a_plus, a_minus)
                     d[e, q] = _trace_step(d[e, q], stdp, g_c)
     for r in range(k.n_post):
-        j = lists.post[r]
-        for q in range(k.nl):
+        j = post_list[r]
+        for q in range(nl):
             if alive[q]:
                 x_post[j, q] = _trace_step(x_post[j, q], now[j, q], g_post)
 
@@ -617,18 +629,19 @@ def _stdp(k: Chunk, g: Graph, trace: np.ndarray, w: Work) -> None:
 def _shift_spikes(k: Chunk, n_prev: int, n_now: int, w: Work) -> int:
     """This step's spikes become the next step's arrivals (``prev``; ``now`` cleared).
     Returns the length of the new ``prev`` list."""
-    prev, now, lists = w.lanes.prev, w.lanes.now, w.lists
+    prev, now, prev_list, now_list = w.lanes.prev, w.lanes.now, w.lists.prev, w.lists.now
+    nl = k.nl
     zero32 = np.float32(0.0)
     for r in range(n_prev):
-        i = lists.prev[r]
-        for q in range(k.nl):
+        i = prev_list[r]
+        for q in range(nl):
             prev[i, q] = zero32
     for r in range(n_now):
-        j = lists.now[r]
-        for q in range(k.nl):
+        j = now_list[r]
+        for q in range(nl):
             prev[j, q] = now[j, q]
             now[j, q] = zero32
-        lists.prev[r] = j
+        prev_list[r] = j
     return n_now
 
 
@@ -638,20 +651,20 @@ def _outcome(b: int, q: int, call: Call, lanes: Lanes) -> None:
     tie-break value of its window (the first if equal), silence, PM spike counts."""
     ints, table, out = call.graph.ints, call.inputs.table, call.outputs
     na, T, SIZE = ints[I_NA], ints[I_T], table.shape[0]
-    counts, cand = lanes.counts, lanes.cand
+    counts, cand, silent, pm_spikes = lanes.counts, lanes.cand, out.silent, out.pm_spikes
     if ints[I_COUNT] != 0:
         top = 0
         for a in range(na):
             top = max(top, counts[a, q])
         for a in range(na):
             cand[a, q] = counts[a, q] == top
-        out.silent[b] = top == 0
+        silent[b] = top == 0
     elif lanes.first[q] < 0:
         for a in range(na):
             cand[a, q] = True
-        out.silent[b] = True
+        silent[b] = True
     else:
-        out.silent[b] = False
+        silent[b] = False
     best = -1
     tie0 = lanes.pos[q] + T * na
     for a in range(na):
@@ -659,7 +672,7 @@ def _outcome(b: int, q: int, call: Call, lanes: Lanes) -> None:
             best = a
     out.action[b] = best
     for a in range(na):
-        out.pm_spikes[b, a] = counts[a, q]
+        pm_spikes[b, a] = counts[a, q]
 
 
 @jit.inline
@@ -681,23 +694,26 @@ def _store_eligibility(b: int, q: int, g: Graph, learning: Learning, lanes: Lane
 def _rest_lane(q: int, k: Chunk, n_prev: int, n_off: int, g: Graph, w: Work) -> None:
     """Lane q back to rest: its spikes, potentials, traces and STDP."""
     lanes, lists = w.lanes, w.lists
+    prev, v, x_pre, x_post, d = lanes.prev, lanes.v, lanes.x_pre, lanes.x_post, lanes.d
+    prev_list, off_list, pre_list, post_list = lists.prev, lists.off, lists.pre, lists.post
+    p_ptr = g.p_ptr
     zero32 = np.float32(0.0)
     v_rest = g.lif[LIF_REST]
     for r in range(n_prev):
-        lanes.prev[lists.prev[r], q] = zero32
+        prev[prev_list[r], q] = zero32
     if v_rest == 0:
         for r in range(n_off):
-            lanes.v[lists.off[r], q] = zero32
+            v[off_list[r], q] = zero32
     else:
         for j in range(g.bias.shape[0]):
-            lanes.v[j, q] = v_rest
+            v[j, q] = v_rest
     for r in range(k.n_pre):
-        i = lists.pre[r]
-        lanes.x_pre[i, q] = zero32
-        for e in range(g.p_ptr[i], g.p_ptr[i + 1]):
-            lanes.d[e, q] = zero32
+        i = pre_list[r]
+        x_pre[i, q] = zero32
+        for e in range(p_ptr[i], p_ptr[i + 1]):
+            d[e, q] = zero32
     for r in range(k.n_post):
-        lanes.x_post[lists.post[r], q] = zero32
+        x_post[post_list[r], q] = zero32
 
 
 @jit.inline
@@ -706,33 +722,41 @@ def _finish_lanes(k: Chunk, n_alive: int, n_prev: int, n_off: int, call: Call,
     """Every lane with a network moves on a step; a lane whose decision is over writes its
     network's outcome, steps, eligibility and noise position, and goes back to rest.
     Returns the lanes with a network left."""
-    g, lanes = call.graph, w.lanes
+    g, lanes, learning = call.graph, w.lanes, call.learning
     na, window, SIZE = g.ints[I_NA], g.ints[I_WINDOW], call.inputs.table.shape[0]
-    at, t_of = lanes.at, lanes.t_of
+    at, t_of, alive, end, net, pos = lanes.at, lanes.t_of, lanes.alive, lanes.end, lanes.net, \
+        lanes.pos
+    steps, pos_b, learn = call.outputs.steps, call.inputs.noise_pos, learning.learn
     for q in range(k.nl):
-        if not lanes.alive[q]:
+        if not alive[q]:
             continue
         t_of[q] += 1
         at[q] = at[q] + na - SIZE if at[q] + na >= SIZE else at[q] + na
-        if t_of[q] < lanes.end[q]:
+        if t_of[q] < end[q]:
             continue
-        lanes.alive[q] = False
+        alive[q] = False
         n_alive -= 1
-        b = lanes.net[q]
+        b = net[q]
         _outcome(b, q, call, lanes)
-        call.outputs.steps[b] = t_of[q]
-        if call.learning.learn:
-            _store_eligibility(b, q, g, call.learning, lanes)
-        call.inputs.noise_pos[b] = (lanes.pos[q] + window) % SIZE
+        steps[b] = t_of[q]
+        if learn:
+            _store_eligibility(b, q, g, learning, lanes)
+        pos_b[b] = (pos[q] + window) % SIZE
         _rest_lane(q, k, n_prev, n_off, g, w)
     return n_alive
 
 
-@jit.inline
+@jit.njit(_nrt=False)
 def _run_chunk(k: Chunk, tick: int, call: Call, w: Work) -> int:
     """The decisions of chunk ``k``'s networks, step by step over the lanes (see the module
     docstring); ``tick`` counts the steps of the call (returned, advanced). Every lane ends
-    at rest: the next chunk starts clean."""
+    at rest: the next chunk starts clean.
+
+    Compiled without numba's reference counting (``_nrt=False``): it allocates nothing and
+    keeps no array beyond the call (they belong to the caller's ``call`` and ``w``). With
+    counting, each step helper inlined here would count a reference to every array of the
+    named tuples it takes, on every step (hundreds of atomic operations a step: several times
+    the work of a step of a one-plate decision)."""
     g, inp = call.graph, call.inputs
     nxt, n_alive, n_prev, n_off = k.a0, 0, 0, 0
     w.lanes.alive[:] = False
