@@ -28,6 +28,7 @@ import numpy as np
 import snnctl  # noqa: F401  (registers the env)
 from snnctl.controllers.region_policy import RegionPolicyController
 from snnctl.envs import ENV_ID, BallOnPlateEnv, BallOnPlateVectorEnv
+from snnctl.physics.batch import BATCH_GROUP, THREADED_GROUP
 from snnctl.physics.compiled import kernels_ready, numpy_twins
 
 VECTOR_SIZES = (1, 64, 1024, 4096)
@@ -97,7 +98,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="runs per figure (best kept)")
     args = parser.parse_args()
     t0 = time.perf_counter()
-    if not (kernels_ready() and kernels_ready("threaded batch")):
+    if not (kernels_ready(BATCH_GROUP) and kernels_ready(THREADED_GROUP)):
         print("numba cannot run here: both columns are the NumPy twins")
     print(f"kernels ready (compiled or loaded from numba's cache) in "
           f"{time.perf_counter() - t0:.1f} s; load average {os.getloadavg()[0]:.1f} on "

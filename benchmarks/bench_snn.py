@@ -50,7 +50,7 @@ PATHS = tuple(sorted(PATHS, key=lambda p: p[0] == "reference"))
 
 
 def record(batch: int, steps: int, seed: int = 0):
-    """(env, [(obs, reward, info t_s, terminated)]) of a run of ``batch`` plates under a
+    """(env, [(obs, next obs, reward, info t_s, terminated)]) of a run of ``batch`` plates under a
     learning controller (:func:`record_with` on the paper task's vector env)."""
     env = BallOnPlateVectorEnv(num_envs=batch, init_pos_min_m=0.05)
     return env, record_with(env, steps, seed)
@@ -60,10 +60,10 @@ def timed_loop(ctl, data, n: int, actions: list[np.ndarray] = None) -> np.ndarra
     """Wall time (s) of each of ``n`` predict+observe calls (actions appended if a list)."""
     times = np.empty(n)
     for i in range(n):
-        obs, r, info, term = data[i % len(data)]
+        obs, nxt, r, info, term = data[i % len(data)]
         t0 = time.perf_counter()
         a = ctl.predict(obs)
-        ctl.observe(r, info, term)
+        ctl.observe(nxt, r, info, term)
         times[i] = time.perf_counter() - t0
         if actions is not None:
             actions.append(a)
@@ -153,8 +153,8 @@ def record_with(env, steps: int, seed: int = 0):
     for _ in range(steps):
         a = ctl.predict(obs)
         nxt, _, term, _, info = env.step(a)
-        out.append((obs, info["axis_reward"], {"t_s": info["t_s"]}, term))
-        ctl.observe(obs, info["axis_reward"], info, term)
+        out.append((obs, nxt, info["axis_reward"], {"t_s": info["t_s"]}, term))
+        ctl.observe(nxt, info["axis_reward"], info, term)
         obs = nxt
     return out
 

@@ -446,6 +446,7 @@ class BDMSNNKind(ControllerKind):
         for _ in range(WARM_UP_DECISIONS * copy.decision_period_steps):
             copy.predict(batch)
             copy.observe(batch, env_reward, {"t_s": np.full(1, 1.0)}, np.zeros(1, bool))
+        cast(BDMSNNController, controller).network.prepare()   # (the copy's caches are its own)
 
     def learning_config(self, config: Any, flag: bool) -> Any:
         return config.replace(learn=bool(flag))

@@ -284,6 +284,11 @@ class BDMSNN(nn.Module):
         return st
 
     @no_grad
+    def prepare(self) -> None:
+        """Have the backend build what it caches for this network now (its first decision
+        then costs what every later one does)."""
+        self.backend.prepare(self)
+
     def forward(self, state: torch.Tensor, traces: Traces | None = None,
                 record: bool = False) -> Decision:
         """One decision of every network for its (B,) input state.

@@ -55,6 +55,12 @@ class Backend(Protocol):
         ``traces.settle``, first ``settle(traces.settle, its has_pending, state)``."""
         ...
 
+    def prepare(self, net: BDMSNN) -> None:
+        """Build now what the backend caches for ``net``'s structure and fixed weights, so
+        that its first decision does not (a controller's warm-up before the first timed
+        step)."""
+        ...
+
     def settle(self, rule: RSTDPRule, rows: torch.Tensor,
                next_state: torch.Tensor | None) -> None:
         """The TD settlement of the pending rewards of ``rows`` (B,) bool given each row's

@@ -208,6 +208,9 @@ class NumbaBackend:
         self._views[what] = (t, t.data_ptr(), view)
         return view
 
+    def prepare(self, net: BDMSNN) -> None:
+        self._structure(net)
+
     def _structure(self, net: BDMSNN) -> None:
         key = net.weight_key()
         if self._graph is None or key != self._key:

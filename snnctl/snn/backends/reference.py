@@ -47,6 +47,9 @@ class ReferenceBackend:
         del net  # nothing to cache: the definition recomputes everything it needs
 
     # --- decisions ---------------------------------------------------------------------------
+    def prepare(self, net: BDMSNN) -> None:
+        """Nothing: the reference caches nothing between decisions."""
+
     def decide(self, net: BDMSNN, state: torch.Tensor, explore: bool,
                traces: Traces | None, record: bool) -> Decision:
         if traces is not None and traces.settle is not None:
