@@ -83,9 +83,11 @@ def test_training_phase_trains_once_and_the_metrics_state_it(tmp_path, caplog):
     assert (entries[0] / training.TRAINING_RECORD).stat().st_mtime_ns == stamp
     assert first["train_env_steps"] == second["train_env_steps"] == 300
     assert first["train_wall_s"] == second["train_wall_s"] > 0
-    # the scored run starts from the trained controller: its first checkpoint says so
+    # the scored run starts from the trained controller: its checkpoint keeps that training
+    # (as numbers: a checkpoint carries no path)
     ck = checkpoint.read_checkpoint(tmp_path / "a")
-    assert Path(ck.spec.checkpoint) == training.snapshot_dir(entries[0], 300)
+    assert ck.spec.checkpoint is None
+    assert ck.trained == {"train_env_steps": 300, "train_wall_s": first["train_wall_s"]}
     # another training seed is another entry; a controller without training states 0
     training.run_with_training(spec(train=dataclasses.replace(phase, seed=6)), tmp_path / "c2")
     assert len([p for p in (tmp_path / "c").iterdir() if p.is_dir()]) == 2
