@@ -163,3 +163,16 @@ def test_ppo_controller_runs_closed_loop_like_the_others(trained):
         actions.append(np.stack(run))
     assert actions[0].shape == (100, 3, 2) and np.all(np.abs(actions[0]) <= 1.0)
     np.testing.assert_array_equal(actions[0], actions[1])    # deterministic evaluation
+
+
+def test_a_decision_costs_the_policy_networks_multiply_accumulates(trained):
+    """PPO's work per decision (one plate, both axes) is its policy network's layers,
+    in x out each, from the observation to the action (the value network is not run)."""
+    from snnctl.baselines.ppo_config import ACTION_DIM, OBS_DIM
+    from snnctl.baselines.ppo_kind import KIND
+
+    _, controller = trained
+    widths = [OBS_DIM, *SMOKE.net_arch_pi, ACTION_DIM]
+    expected = sum(a * b for a, b in zip(widths[:-1], widths[1:]))
+    assert controller.macs_per_decision() == expected == 4 * 64 + 64 * 64 + 64 * 2
+    assert KIND.meta(controller)["macs_per_decision"] == expected

@@ -167,3 +167,30 @@ def test_tensorboard_raster_is_the_latest_decision_though_few_are_recorded(task,
     log.close()
     assert sorted(log.rasters) == list(range(spec.tb_every, spec.steps + 1, spec.tb_every))
     assert recorded == (spec.steps // spec.tb_every) * lazy.decision_period_steps
+
+
+def test_synaptic_operations_are_spikes_times_fan_out_of_every_sampled_decision():
+    """A recorded decision's synaptic operations are its spikes (over the decision's own
+    steps) times each neuron's fan-out, summed over the plate's networks; every
+    SYNOPS_SAMPLE_EVERY-th decision is sampled; the counts survive a checkpoint."""
+    from snnctl.controllers.bdm_snn import SYNOPS_SAMPLE_EVERY
+
+    env = BallOnPlateEnv()
+    c = _ctl()
+    obs, _ = env.reset(seed=1)
+    assert c.synops_per_decision() is None
+    fan = c.network.fan_out().numpy()
+    pops = c.network.slices
+    assert fan[pops["PM"]].min() >= 1 and fan.sum() > 0
+    manual = []
+    for k in range(2 * SYNOPS_SAMPLE_EVERY + 1):
+        a = c.predict(obs[None])                     # (the paper's task decides every step)
+        if k % SYNOPS_SAMPLE_EVERY == 0:             # a sampled decision: it was recorded
+            T = c.last_decision_steps()[0]
+            raster = c._raster.raster.numpy()
+            manual.append(sum(float(raster[:T[n], n].sum(axis=0) @ fan)
+                              for n in range(c.n_networks)))
+        obs, _, term, _, info = env.step(a[0])
+        c.observe(obs[None], info["axis_reward"][None], info, np.array([term]))
+    assert c.synops_per_decision() == pytest.approx(np.mean(manual), rel=1e-12)
+    assert restored(c).synops_per_decision() == c.synops_per_decision()

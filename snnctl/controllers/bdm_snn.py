@@ -38,6 +38,10 @@ from snnctl.snn.structure import Decision
 from snnctl.spec import RunSpec
 from snnctl.tasks import Task, make_task
 
+SYNOPS_SAMPLE_EVERY = 20
+"""Every this-many-th decision of the networks records its spikes to count its synaptic
+operations (spikes times fan-out; the others are not recorded: recording costs time). The
+sample is regular in the decision count, so its mean estimates every decision's."""
 WARM_UP_DECISIONS = 2
 """Decisions of the warm-up copy: the second delivers the first's reward (every kernel of a
 decision and of learning then ran once)."""
@@ -110,6 +114,11 @@ class BDMSNNController:
         TensorBoard logger turns it on for the decision period before each raster it logs)."""
         self._last: Decision | None = None
         self._raster: Decision | None = None
+        self._fan_out = self.network.fan_out()
+        self._synops = np.zeros(3)
+        """Decisions made; of them sampled; synaptic operations of the sampled decisions,
+        summed over the plates' networks and divided by the plates (a run's statistics: an
+        episode's reset keeps them)."""
         self._new_episodes(None)
 
     @property
@@ -245,8 +254,13 @@ class BDMSNNController:
         new state), then decide for every network."""
         if self._decided and self.config.learn and np.count_nonzero(self._credit):
             self.rule.reward(self._acc, self._credit, discount=self._weight(self._i))
-        out = self.network(torch.from_numpy(states.reshape(-1)), record=self.record_raster)
+        sample = self._synops[0] % SYNOPS_SAMPLE_EVERY == 0
+        self._synops[0] += 1
+        out = self.network(torch.from_numpy(states.reshape(-1)),
+                           record=self.record_raster or bool(sample))
         self._last = out
+        if sample and out.raster is not None:
+            self._count_synops(out)
         if out.raster is not None:
             self._raster = out
         self._hold[..., 0] = out.action.numpy().reshape(-1, self.n_networks)
@@ -328,6 +342,7 @@ class BDMSNNController:
                      "waiting": torch.from_numpy(self._wait.copy()),
                      "potential": torch.from_numpy(self._phi.copy()),
                      "steps": self._i, "decided": self._decided},
+            "synops": torch.from_numpy(self._synops.copy()),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -356,6 +371,11 @@ class BDMSNNController:
         self.rule.load_state_dict(state["rule"])
         self._last = self._raster = None
         self._new_episodes(None)
+        synops = state.get("synops")       # (checkpoints from before it was counted: none)
+        self._synops = np.zeros(3) if synops is None else \
+            torch.as_tensor(synops, dtype=torch.float64).numpy().copy()
+        if self._synops.shape != (3,):
+            raise ValueError(f"synops has shape {self._synops.shape}; expected (3,)")
         if "task" in state:            # (checkpoints from before tasks and holds have none)
             self.task.load_state_dict({k: torch.as_tensor(v).numpy()
                                        for k, v in state["task"].items()})
@@ -383,6 +403,23 @@ class BDMSNNController:
             out[target] = w.detach().cpu().numpy().reshape(self.n_plates, self.n_networks,
                                                            self.network.ns, self.network.na)
         return out
+
+    def _count_synops(self, out: Decision) -> None:
+        """Add a recorded decision's synaptic operations: each network's spikes over its
+        decision's steps, times each neuron's fan-out."""
+        raster = out.raster
+        if raster is None:
+            return
+        steps = out.steps.to(torch.int64)
+        live = torch.arange(raster.shape[0])[:, None] < steps[None, :]      # (T, B)
+        spikes = (raster & live[..., None]).sum(dim=0).to(torch.float64)    # (B, N)
+        self._synops[1] += 1
+        self._synops[2] += float((spikes @ self._fan_out).sum()) / self.n_plates
+
+    def synops_per_decision(self) -> float | None:
+        """Mean synaptic operations of one decision of one plate (all its axes' networks:
+        spikes times fan-out) over the sampled decisions so far (None: none yet)."""
+        return float(self._synops[2] / self._synops[1]) if self._synops[1] else None
 
     def last_raster(self) -> dict[str, np.ndarray]:
         """Per population, (T, n) bool spikes of the last recorded decision (``record_raster``)
@@ -461,7 +498,8 @@ class BDMSNNKind(ControllerKind):
         return cast(BDMSNNController, controller).last_step()
 
     def meta(self, controller: Controller) -> dict[str, Any]:
-        return {"backend": cast(BDMSNNController, controller).backend}
+        ctrl = cast(BDMSNNController, controller)
+        return {"backend": ctrl.backend, "synops_per_decision": ctrl.synops_per_decision()}
 
 
 KIND = BDMSNNKind()

@@ -222,6 +222,19 @@ class BDMSNN(nn.Module):
             self.__dict__["_watch"] = watch
         return gens + (sum(map(_VERSION, watch[1])),)
 
+    def fan_out(self) -> torch.Tensor:
+        """(N,) float64: how many synapses each neuron's spike reaches (every projection, fixed
+        and plastic: the structure, whatever the weights), for synaptic-operation counts."""
+        out = torch.zeros(self.n_neurons, dtype=torch.float64)
+        for name, proj in self.fixed.items():
+            src = self.slices[self.specs[name].source]
+            out[src] += proj.mask.to(torch.float64).sum(dim=1)
+        for name, plastic in self.plastic.items():
+            src = self.slices[self.specs[name].source]
+            out[src] += torch.bincount(plastic.pre_idx.to(torch.int64),
+                                       minlength=src.stop - src.start).to(torch.float64)
+        return out
+
     def fixed_weights(self) -> torch.Tensor:
         """(N, N) signed weights [pre, post] of every fixed projection (cached)."""
         key = self.weight_key()
