@@ -164,6 +164,12 @@ def snnctl(args, cwd: Path, timeout: float = 600, check: bool = True):
     return proc
 
 
+LOCKSTEP_RTO_MIN_S = 0.025
+"""The lock-step build answers a CMD when the next 20 ms servo frame starts, so its round
+trip is spread over a frame; a resend timeout below a frame (the link's 5 ms floor) resends
+about 1 CMD in 400 early (7 in 3000 measured). One frame plus the line's byte times."""
+
+
 def serial_run(cwd: Path, name: str, url: str, timing: str, *extra: str) -> Path:
     """``snnctl mode=serial`` against ``url`` into ``cwd/name``; returns the run folder."""
     snnctl(["mode=serial", f"serial.url='{url}'", f"serial.timing={timing}", "progress=none",
@@ -623,7 +629,8 @@ def test_lqr_balances_the_ball_for_60_simulated_seconds_through_the_firmware(tmp
     trace_path = tmp_path / "trace.json"
     t0 = time.perf_counter()
     run = serial_run(tmp_path, "lqr", hil_url("lockstep", seed=0, trace=trace_path),
-                     "lockstep", "controller=lqr", f"steps={BALANCE_STEPS}")
+                     "lockstep", "controller=lqr", f"steps={BALANCE_STEPS}",
+                     f"serial.rto_min_s={LOCKSTEP_RTO_MIN_S}")
     wall = time.perf_counter() - t0
     metrics = json.loads((run / "metrics.json").read_text())
     trace = trace_of(trace_path)
