@@ -39,10 +39,9 @@ METHODS = {"lqr": ("lqr", 0), "ppo": ("ppo", 2048), "ppo_matched": ("ppo", 1024)
            "bdm_snn_online": ("bdm_snn", 0), "bdm_snn_trained": ("bdm_snn", 1024)}
 """The paper comparison's rows: method -> (controller, training env steps) with
 comparison.ppo_steps=2048, comparison.matched_steps=1024."""
-TRAINING = ("train_env_steps", "train_wall_s", "macs_per_decision")
-"""What a run's metrics.json states besides what its trajectory gives: its training, and
-(PPO) the multiply-accumulates of a decision."""
-"""Columns stating the training (checked against the snapshots, not the trajectories)."""
+TRAINING = ("train_env_steps", "train_wall_s", "macs_per_decision", "synops_per_decision")
+"""What a run's metrics.json states besides what its trajectory gives: its training, and the
+cost of a decision (PPO's multiply-accumulates, the BDM-SNN's synaptic operations)."""
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

@@ -85,11 +85,14 @@ class CalibrationConfig:
     the square of the roll's length."""
     tilt_start_m: float = 0.08
     """A roll starts this far from the centre, opposite to where it will roll, m."""
-    tilt_steps: int = 60
-    """Control periods of each roll of the servo test (1.2 s)."""
+    tilt_steps: int = 100
+    """Longest roll of the servo test, control periods (2 s). The error of a fitted
+    acceleration falls as the roll's length to the power 2.5, so a roll goes on until the
+    ball reaches :attr:`edge_m`: over 5 noise seeds of the HIL plate, rolls cut at 1.2 s
+    left tilt-gain errors up to 10 %."""
     edge_m: float = 0.085
-    """A roll's fit ends where the ball comes this far from the centre on either axis (the
-    ball near the plate's edge), m."""
+    """A roll (and its fit) ends where the ball comes this far from the centre on either axis
+    (the ball near the plate's edge), m."""
     fit_skip_s: float = 0.3
     """The first seconds of a roll left out of its fit: the command delay and the servo's
     transient (to a few per mille after delay + 5 servo lags; :func:`calibrate` says when the
@@ -111,10 +114,12 @@ class CalibrationConfig:
     """A ball slower than this before the step is at rest, m/s."""
     max_delay_steps: int = 4
     """Largest command delay tried, control periods."""
-    delay_rms_tolerance: float = 0.05
+    delay_rms_tolerance: float = 0.01
     """The step response of a ball fixes the sum of command delay and servo lag well, their
     split only coarsely (the position is the double integral of the tilt): of the delays whose
-    best fit is within this fraction of the best RMS, the shortest is taken."""
+    best fit is within this fraction of the best RMS, the shortest is taken. On the HIL plate
+    (true delay 1.1 periods) the best and the next delay's fits differ by 1-7 %; at 5 % a
+    delay of 0 with a lag 30 ms too long was taken in 3 of 5 noise seeds."""
     tau_max_s: float = 0.15
     """Largest servo lag tried, s."""
     tau_step_s: float = 0.002
@@ -358,18 +363,26 @@ class TiltFit:
 
 
 def _roll(plate: RawPlate, hand: Hand, touch: RigCalibration, axis: int, wire_rad: float,
-          start_m: float, steps: int, what: str, min_frac: float) -> tuple[np.ndarray,
-                                                                           np.ndarray]:
+          start_m: float, steps: int, what: str, min_frac: float,
+          edge_m: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
     """One roll: the ball held at ``start_m`` on ``axis`` (0 on the other), let go under the
-    raw wire tilt; returns (plate clock s, calibrated positions (n, 2) m) of its readings."""
+    raw wire tilt for ``steps`` control periods, or until a reading puts it ``edge_m`` from
+    the centre on either axis; returns (plate clock s, calibrated positions (n, 2) m) of its
+    readings."""
     start = [0.0, 0.0]
     start[axis] = start_m
     hand.place(start[0], start[1], what)
     plate.hold((0, 0), PLACE_HOLD_STEPS)
     hand.release()
-    readings = plate.hold(_wire(axis, wire_rad), steps)
+    wire = _wire(axis, wire_rad)
+    readings: list[pr.Pos] = []
+    for _ in range(steps):
+        p = plate.command(wire)
+        readings.append(p)
+        if p.touch and np.max(np.abs(touch.position_m(p.x_um, p.y_um))) >= edge_m:
+            break
     plate.level()
-    got = _touched(readings, int(math.ceil(min_frac * steps)),
+    got = _touched(readings, int(math.ceil(min_frac * len(readings))),
                    f"servo test, {AXES[axis]} wire tilt {wire_rad:+.3f} rad")
     return _times_s(got), np.array([touch.position_m(p.x_um, p.y_um) for p in got])
 
@@ -424,7 +437,8 @@ def measure_tilt(plate: RawPlate, hand: Hand, touch: RigCalibration, plant: Plan
         for tilt in cfg.tilt_tilts_rad:
             start = -direction[axis] * float(np.sign(tilt)) * cfg.tilt_start_m
             t, pos = _roll(plate, hand, touch, axis, tilt, start, cfg.tilt_steps,
-                           f"the start mark of the {AXES[axis]} roll", cfg.min_readings_frac)
+                           f"the start mark of the {AXES[axis]} roll", cfg.min_readings_frac,
+                           cfg.edge_m)
             try:
                 a, n = roll_acceleration(t, pos, cfg.fit_skip_s, cfg.moved_m,
                                          plant.viscous_friction, cfg.edge_m)
