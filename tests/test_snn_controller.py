@@ -187,7 +187,7 @@ def test_synaptic_operations_are_spikes_times_fan_out_of_every_sampled_decision(
         a = c.predict(obs[None])                     # (the paper's task decides every step)
         if k % SYNOPS_SAMPLE_EVERY == 0:             # a sampled decision: it was recorded
             T = c.last_decision_steps()[0]
-            raster = c._raster.raster.numpy()
+            raster = c._last.raster.numpy()
             manual.append(sum(float(raster[:T[n], n].sum(axis=0) @ fan)
                               for n in range(c.n_networks)))
         obs, _, term, _, info = env.step(a[0])

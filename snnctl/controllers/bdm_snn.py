@@ -261,7 +261,7 @@ class BDMSNNController:
         self._last = out
         if sample and out.raster is not None:
             self._count_synops(out)
-        if out.raster is not None:
+        if self.record_raster and out.raster is not None:   # (a synops sample is not kept)
             self._raster = out
         self._hold[..., 0] = out.action.numpy().reshape(-1, self.n_networks)
         self._hold[..., 1] = states
