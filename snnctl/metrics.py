@@ -59,6 +59,11 @@ HIGHER_IS_BETTER = ("time_in_target_frac",)
 """Metrics where a higher value is better (for every other one, lower is better or the
 comparison only orders the groups)."""
 
+REFLEX_GRACE_STEPS = 1000
+"""Control steps at the start of a run after which a protective reflex's overrides are
+counted in ``reflex_override_frac`` (the first steps of an online run are its learning's
+start, when the reflex is expected to act)."""
+
 NON_METRIC_KEYS = ("steps", "seed", "controller", "mode", "completed", "params",
                    "eval_start_step", "eval_steps", "position_source", "error", "env_steps",
                    "wall_s", "compile_s", "backend", "stop_reason", "plant_kind")
@@ -228,6 +233,25 @@ def error_std_m(error_m: np.ndarray) -> np.ndarray:
     """Population standard deviation (ddof 0) of the error ``(N, A)`` per axis -> ``(A,)``, m."""
     e = _as_na("error_m", error_m)
     return e.std(axis=0, ddof=0)
+
+
+def rms_error_m(error_m: np.ndarray) -> np.ndarray:
+    """Root mean square of each column of ``error_m`` (N, A), m (A,): the mean is kept, so it
+    is at least the standard deviation (:func:`error_std_m`)."""
+    return np.sqrt(np.mean(np.asarray(error_m, dtype=np.float64) ** 2, axis=0))
+
+
+def reflex_overrides(traj: Mapping[str, np.ndarray], axes: tuple[str, ...] = AXES,
+                     grace_steps: int = REFLEX_GRACE_STEPS) -> dict[str, Any]:
+    """How often a protective reflex overrode the networks, from the trajectory's
+    ``reflex_<axis>`` columns (0/1 per control step): ``reflex_overrides``, the overridden
+    (step, axis) pairs of the whole run; ``reflex_override_frac``, their fraction of the
+    (step, axis) pairs after the first ``grace_steps`` steps (None when the run is not longer).
+    """
+    r = np.stack([np.asarray(traj[f"reflex_{a}"], dtype=np.float64) != 0 for a in axes], 1)
+    late = r[grace_steps:]
+    return {"reflex_overrides": int(r.sum()),
+            "reflex_override_frac": float(late.mean()) if late.size else None}
 
 
 def radial_error_m(error_m: np.ndarray) -> np.ndarray:
@@ -507,10 +531,13 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
             per-axis metrics are those of these axes.
     Returns:
         JSON-able dict. Over the evaluation window (the last ``eval_window_frac`` of the
-        steps): ``std_error_{x,y}_m``, ``mean_radial_error_m``, ``rms_radial_error_m``,
+        steps): ``std_error_{x,y}_m``, ``rms_error_{x,y}_m``, ``mean_radial_error_m``,
+        ``rms_radial_error_m``,
         ``hf_power_ratio_{x,y}`` (at ``cutoff_hz``) and ``hf_power_ratio_{x,y}_<fc>hz`` (at
         each extra cut-off), ``spectral_decay_{x,y}_db_dec``, ``time_in_target_frac``,
         ``control_effort_rms_rad`` (and ``_x``/``_y``), ``control_effort_change_rms_rad``.
+        With a protective reflex's columns (``reflex_{x,y}``): ``reflex_overrides`` and
+        ``reflex_override_frac`` (:func:`reflex_overrides`).
         Over the whole run: ``time_to_target_s`` on the run clock (:func:`run_clock_s`;
         ``None`` when the target is never held for ``hold_s``), ``decision_us_p50``/``_p99``/
         ``_max``. Plus ``steps``,
@@ -551,6 +578,9 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
     std = error_std_m(e_w)
     for k, axis in enumerate(axes):
         out[f"std_error_{axis}_m"] = float(std[k])
+    rms = rms_error_m(e_w)
+    for k, axis in enumerate(axes):
+        out[f"rms_error_{axis}_m"] = float(rms[k])
     out["mean_radial_error_m"], out["rms_radial_error_m"] = radial_error_stats_m(e_w)
     flat_axes = constant_axes(e_w)
     for k, axis in enumerate(axes):
@@ -574,6 +604,8 @@ def compute_metrics(traj: Mapping[str, np.ndarray], params: MetricsParams, *,
     for a in axes:
         out[f"control_effort_rms_{a}_rad"] = eff[f"rms_{a}"]
     out["control_effort_change_rms_rad"] = eff["change_rms"]
+    if all(f"reflex_{a}" in traj for a in axes):
+        out.update(reflex_overrides(traj, axes))
     lat = latency_stats_us(np.asarray(traj["decision_us"]), p.latency_percentiles)
     for key, value in lat.items():
         out[f"decision_us_{key}"] = _json_number(value)

@@ -253,3 +253,21 @@ def test_params_validation_names_the_field(field, value, match):
 def test_for_run_matches_the_control_period():
     p = MetricsParams.for_run(0.01, 0.005)
     assert p.fs_hz == pytest.approx(100.0) and p.target_half_width_m == 0.005
+
+
+def test_per_axis_rms_keeps_the_mean_and_the_reflex_is_counted_after_the_grace():
+    n = 2000
+    rng = np.random.default_rng(3)
+    x = 0.002 + 0.001 * rng.standard_normal(n)
+    traj = make_traj(x, np.zeros(n))
+    m = compute_metrics(traj, MetricsParams(), meta=META)
+    w = x[n // 2:]
+    assert m["rms_error_x_m"] == pytest.approx(np.sqrt(np.mean(w ** 2)), rel=1e-12)
+    assert m["rms_error_x_m"] > m["std_error_x_m"] and m["rms_error_y_m"] == 0.0
+    assert "reflex_overrides" not in m                  # no reflex: no count
+    rx, ry = np.zeros(n), np.zeros(n)
+    rx[:mt.REFLEX_GRACE_STEPS] = 1                       # the start of an online run
+    ry[[1500, 1501]] = 1
+    m = compute_metrics({**traj, "reflex_x": rx, "reflex_y": ry}, MetricsParams(), meta=META)
+    assert m["reflex_overrides"] == mt.REFLEX_GRACE_STEPS + 2
+    assert m["reflex_override_frac"] == pytest.approx(2 / (2 * (n - mt.REFLEX_GRACE_STEPS)))

@@ -20,6 +20,8 @@ from snnctl.snn import BDMSNNConfig
 from snnctl.tasks.plate import PlateTask
 
 ROBUST = preset("task", "robust")
+ROBUST_V1 = preset("task", "robust_v1")
+"""The graded design (task=robust before docs/results/design.md)."""
 
 
 @pytest.mark.parametrize("field, value, match", [
@@ -31,16 +33,30 @@ ROBUST = preset("task", "robust")
     ("tilt_levels_rad", (0.01, -0.01), "tilt_levels_rad"),
     ("encoder", "grid", "encoder"),
     ("potential_scale_m", float("nan"), "potential_scale_m"),
+    ("potential_lead_steps", -1, "potential_lead_steps"),
+    ("potential_lead_steps", 1.5, "potential_lead_steps"),
+    ("tilt_gains_rad_m", (0.0,), "tilt_gains_rad_m"),
+    ("reflex_decel_m_s2", 0.0, "reflex_decel_m_s2"),
+    ("reflex_edge_m", -0.01, "reflex_edge_m"),
 ])
 def test_a_task_that_makes_no_sense_names_the_field(field, value, match):
     kw = {"decoder": "levels"} if field == "tilt_levels_rad" else {}
+    base = ROBUST_V1 if field == "tilt_bins_rad" else ROBUST    # (the graded decoder's field)
     with pytest.raises(ValueError, match=match):
-        ROBUST.replace(**kw, **{field: value})
+        base.replace(**kw, **{field: value})
 
 
 def test_tilts_beyond_the_plate_and_mismatched_decoders_are_refused():
     with pytest.raises(ValueError, match="tilt_bins_rad.*max_tilt_rad"):
+        PlateTask(PlantParams(max_tilt_rad=0.05), ROBUST_V1)
+    with pytest.raises(ValueError, match="tilt_limit_rad.*max_tilt_rad"):
         PlateTask(PlantParams(max_tilt_rad=0.05), ROBUST)
+    with pytest.raises(ValueError, match="reflex_tilt_rad.*max_tilt_rad"):
+        PlateTask(PlantParams(max_tilt_rad=0.05), ROBUST.replace(tilt_limit_rad=0.05))
+    with pytest.raises(ValueError, match="reflex_edge_m.*inside the plate"):
+        PlateTask(PlantParams(half_width_m=0.05), ROBUST)
+    with pytest.raises(ValueError, match="decoder='proportional' needs encoder='sliding'"):
+        dp.DecisionParams(decoder="proportional")
     with pytest.raises(ValueError, match="decoder='graded' needs encoder='sliding'"):
         dp.DecisionParams(decoder="graded")
     with pytest.raises(ValueError, match="decoder='sign'.*encoder='regions'"):
@@ -63,17 +79,105 @@ def test_sliding_states_are_the_sign_and_bin_of_sigma():
 
 
 def test_graded_and_level_decoders():
-    nb = len(ROBUST.sliding_edges_m) + 1
-    states = np.arange(ROBUST.n_states)
+    nb = len(ROBUST_V1.sliding_edges_m) + 1
+    states = np.arange(ROBUST_V1.n_states)
     for a, sign in ((0, -1.0), (1, 1.0)):
-        tilt = dp.decode_action(np.full_like(states, a), states, ROBUST)
-        assert np.allclose(tilt, sign * np.asarray(ROBUST.tilt_bins_rad)[states % nb])
-    levels = ROBUST.replace(decoder="levels", tilt_levels_rad=(-0.02, 0.0, 0.02))
+        tilt = dp.decode_action(np.full_like(states, a), states, ROBUST_V1)
+        assert np.allclose(tilt, sign * np.asarray(ROBUST_V1.tilt_bins_rad)[states % nb])
+    levels = ROBUST_V1.replace(decoder="levels", tilt_levels_rad=(-0.02, 0.0, 0.02))
     assert levels.n_actions == 3
     assert np.allclose(dp.decode_action(np.array([0, 1, 2]), np.array([3, 3, 9]), levels),
                        [-0.02, 0.0, 0.02])
     with pytest.raises(ValueError, match="levels"):
         dp.correct_action(states, levels)
+
+
+def test_the_proportional_decoder_sizes_the_chosen_direction_by_the_continuous_sigma():
+    k, limit = ROBUST.tilt_gains_rad_m[0], ROBUST.tilt_limit_rad
+    assert ROBUST.n_actions == 2 and ROBUST.needs_sigma
+    sigma = np.array([-0.02, -0.001, 0.0, 0.0004, 0.05])
+    states = dp.discretise(sigma, np.zeros_like(sigma), ROBUST)
+    for a, sign in ((0, -1.0), (1, 1.0)):
+        tilt = dp.decode_action(np.full_like(states, a), states, ROBUST, sigma)
+        assert np.allclose(tilt, sign * np.minimum(k * np.abs(sigma), limit))
+    assert np.array_equal(dp.correct_action(states, ROBUST), (sigma < 0).astype(int))
+    with pytest.raises(ValueError, match="needs sigma_m"):
+        dp.decode_action(states, states, ROBUST)
+    two = ROBUST.replace(tilt_gains_rad_m=(4.0, 16.0))        # the direction and the gain
+    assert two.n_actions == 4
+    assert np.allclose(dp.action_gains_rad_m(two), [-16.0, -4.0, 4.0, 16.0])
+    assert np.allclose(dp.decode_action(np.arange(4), np.zeros(4, int), two,
+                                        np.full(4, 0.001)), [-0.016, -0.004, 0.004, 0.016])
+    with pytest.raises(ValueError, match="correct_action has no reference"):
+        dp.correct_action(states, two)
+    with pytest.raises(ValueError, match="tilt_gains_rad_m"):
+        ROBUST.replace(tilt_gains_rad_m=(16.0, 4.0))
+
+
+def test_the_task_decodes_with_the_sigma_of_the_observation_it_acts_on():
+    plant = PlantParams(delay_steps=0)
+    task = PlateTask(plant, ROBUST.replace(predict_delay=False, potential_lead_steps=0))
+    task.reset(1)
+    obs = np.array([[0.004, -0.003, -0.01, 0.02]])
+    states, _ = task.encode(obs)
+    sigma = obs[:, :2] + ROBUST.sliding_lambda_s * obs[:, 2:]
+    cmd = task.act(np.array([[0, 1]]), states, np.ones(1, bool))
+    want = np.array([-1.0, 1.0]) * np.minimum(ROBUST.tilt_gains_rad_m[0] * np.abs(sigma[0]),
+                                              ROBUST.tilt_limit_rad)
+    assert np.allclose(cmd[0] * plant.max_tilt_rad, want)
+
+
+def test_the_potential_lead_lets_a_decisions_own_command_reach_its_reward():
+    """With a lead of n periods the potential is the state's predicted n periods further with
+    the newest command held: it depends on the command just sent; without, it does not."""
+    plant = PlantParams()
+    obs = np.array([[0.01, -0.004, 0.02, -0.01]])
+    phis = {}
+    for lead in (0, 2):
+        for cmd in (-0.05, 0.05):
+            task = PlateTask(plant, ROBUST.replace(potential_lead_steps=lead))
+            task.reset(1)
+            task.encode(obs)
+            task.act(np.array([[1, 1]]), np.zeros((1, 2), int), np.ones(1, bool))
+            task.commands = task.commands._replace(
+                queue_rad=np.full_like(task.commands.queue_rad, cmd))
+            phis[lead, cmd] = task.encode(obs)[1]
+    assert np.array_equal(phis[0, -0.05], phis[0, 0.05])
+    assert np.all(phis[2, -0.05] != phis[2, 0.05])
+    p, v = predict_ahead(obs[:, :2], obs[:, 2:], task.commands, plant, lead_steps=2)
+    assert np.allclose(phis[2, 0.05], dp.potential(p, v, task.decision))
+    with pytest.raises(ValueError, match="potential_lead_steps.*predict_delay"):
+        ROBUST.replace(predict_delay=False)
+
+
+def test_the_reflex_overrides_a_ball_about_to_leave_and_its_decisions_are_not_credited():
+    d = ROBUST
+    a = d.reflex_decel_m_s2
+    pos = np.array([0.0, 0.06, 0.06, 0.08, -0.05, -0.09])
+    vel = np.array([0.0, 0.0, 0.2, -0.05, -0.2, 0.3])
+    tilt = dp.reflex_tilt(pos, vel, d)
+    stop = pos + vel * np.abs(vel) / (2 * a)
+    acts = np.abs(stop) > d.reflex_edge_m
+    assert acts.tolist() == [False, False, True, True, True, False]
+    assert np.array_equal(tilt[acts], -np.sign(stop[acts]) * d.reflex_tilt_rad)
+    assert np.isnan(tilt[~acts]).all()
+    assert np.isnan(dp.reflex_tilt(pos, vel, d.replace(reflex_edge_m=0.0))).all()
+    # Through the controller: the x axis is overridden, its decision is recorded and not
+    # credited; y is the network's.
+    env = BallOnPlateVectorEnv(num_envs=1, decision=d, init_pos_m=(0.09, 0.0),
+                               init_vel_m_s=(0.1, 0.0))
+    c = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=1)
+    c.reset(1)
+    obs, _ = env.reset(seed=0)
+    cmd = c.predict(obs)
+    rec = c.last_step()
+    assert rec["reflex"].tolist() == [[True, False]]
+    assert cmd[0, 0] * env.params.max_tilt_rad == pytest.approx(-d.reflex_tilt_rad)
+    assert c._credit.tolist() == [False, True]
+    no_reflex = BDMSNNController(env.params, d.replace(reflex_edge_m=0.0), BDMSNNConfig())
+    no_reflex.reset(1)
+    no_reflex.predict(obs)
+    assert "reflex" not in no_reflex.last_step()
 
 
 def test_potential_reward_telescopes_and_ends_at_zero():
@@ -163,7 +267,7 @@ def test_state_dict_in_the_middle_of_a_hold_continues_bit_for_bit(tmp_path):
     c = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=4)
     c.reset(2)
     obs, _ = env.reset(seed=5)
-    obs, _ = drive(c, env, obs, 40)                 # 40 = 13 holds and one step
+    obs, _ = drive(c, env, obs, 40)                 # (hold 1: 40 decisions)
     copy_ = restored(c)
     env2 = copy.deepcopy(env)
     _, a = drive(c, env, obs, 30)

@@ -152,6 +152,9 @@ class BDMSNNController:
             self._step_reward = np.full((self.n_plates, self.n_networks), np.nan)
             """(B, N) the reward of the last step as the rule receives it (undiscounted; NaN
             where the step is not credited)."""
+            self._override = np.zeros((self.n_plates, self.n_networks), dtype=bool)
+            """(B, N) the task's reflex overrode the network's action on the last step (its
+            decision is then not credited)."""
             return
         self.task.reset(self.n_plates, rows.reshape(-1, self.n_networks)[:, 0])
         self._acc[rows] = 0.0
@@ -215,7 +218,12 @@ class BDMSNNController:
             self._decide(states)
         self._decided_now[:] = decide
         self._seen = self._hold[..., 1].copy()
-        return self.task.act(self._hold[..., 0], self._hold[..., 1], self._holding)
+        cmd = self.task.act(self._hold[..., 0], self._hold[..., 1], self._holding)
+        over = getattr(self.task, "overrides", None)
+        if over is not None:                 # a reflex sent its tilt: the action was not taken
+            self._override = np.array(over, dtype=bool)
+            self._credit &= ~self._override.reshape(-1)
+        return cmd
 
     def _encode(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(B, N) states and (B*N,) potentials (None: not a shaped task) of ``obs``: those
@@ -307,8 +315,12 @@ class BDMSNNController:
 
     def last_step(self) -> dict[str, np.ndarray]:
         """What the networks saw and did on the last step (:class:`BDMSNNKind`): ``state``
-        (B, N), ``decided`` (B,), ``reward`` (B, N)."""
-        return {"state": self._seen, "decided": self._decided_now, "reward": self._step_reward}
+        (B, N), ``decided`` (B,), ``reward`` (B, N); with a task's reflex, ``reflex`` (B, N)
+        bool, the reflex's tilt was sent instead of the network's."""
+        out = {"state": self._seen, "decided": self._decided_now, "reward": self._step_reward}
+        if getattr(self.task, "overrides", None) is not None:
+            out["reflex"] = self._override
+        return out
 
     # --- state --------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -423,8 +435,9 @@ class BDMSNNKind(ControllerKind):
     with a decision (``decided``; a decision holds ``task.hold_steps`` steps), and the reward
     its rule received for the step (``reward``: undiscounted; under ``task.reward=potential``
     the potential-based reward; NaN on a step that is not credited, an autoreset's or a
-    serial-line gap's). Loaded from a checkpoint, it takes the checkpoint's network and rule
-    config (all but :data:`RUN_ONLY_FIELDS`).
+    serial-line gap's); under a task's reflex (``task.reflex_edge_m`` > 0) whether the reflex
+    overrode the network's action (``reflex``). Loaded from a checkpoint, it takes the
+    checkpoint's network and rule config (all but :data:`RUN_ONLY_FIELDS`).
     """
 
     name: ClassVar[str] = "bdm_snn"

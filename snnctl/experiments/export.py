@@ -239,6 +239,12 @@ def action_labels(decision: dp.DecisionParams) -> list[str]:
     """A short description of each action of a decision problem."""
     if decision.decoder == "levels":
         return [f"tilt {t:g} rad" for t in decision.tilt_levels_rad]
+    if decision.decoder == "proportional":
+        gains = decision.tilt_gains_rad_m
+        return ([f"tilt toward - by min({g:g} rad/m |sigma|, {decision.tilt_limit_rad:g} rad)"
+                 for g in gains[::-1]]
+                + [f"tilt toward + by min({g:g} rad/m |sigma|, {decision.tilt_limit_rad:g} rad)"
+                   for g in gains])
     return ["tilt toward -", "tilt toward +"]
 
 
@@ -270,7 +276,12 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
     axes = AXIS_NAMES[:A] if A <= len(AXIS_NAMES) else tuple(str(k) for k in range(A))
     states = np.arange(ns).repeat(na)
     actions = np.tile(np.arange(na), ns)
-    tilt = dp.decode_action(actions, states, decision).reshape(ns, na)
+    if decision.needs_sigma:      # the tilt follows the continuous sigma: the signed gains
+        tilt = np.broadcast_to(dp.action_gains_rad_m(decision), (ns, na)).copy()
+        tilt_key = "tilt_gain_rad_m"
+    else:
+        tilt = dp.decode_action(actions, states, decision).reshape(ns, na)
+        tilt_key = "tilt_rad"
     rows = plate * A + np.arange(A)
     visits = net.visits.detach().cpu().numpy()[rows]
     horizon = net.horizon
@@ -305,7 +316,7 @@ def metadata(controller, plate: int, dt_s: float, integration: str,
             "name": controller.task.name,
             "states": _indexed(state_labels(decision)),
             "actions": _indexed(action_labels(decision)),
-            "tilt_rad": tilt,
+            tilt_key: tilt,
             "max_tilt_rad": float(controller.plant.max_tilt_rad),
             "decision": _fields(decision),
         },
@@ -416,7 +427,9 @@ def not_expressed(config: Any, integration: str, horizon: int, visits: np.ndarra
         "action_decoder": {
             "snnctl": "the action a in state s tilts the axis by task.tilt_rad[s, a], as a "
                       "fraction of max_tilt_rad; held for task.decision.hold_steps control "
-                      "steps",
+                      "steps (decoder proportional: by the sign of task.tilt_gain_rad_m[s, a] "
+                      "times min(|gain| |sigma|, tilt_limit_rad), sigma = e + "
+                      "sliding_lambda_s v of every control step)",
             "treat": "map the output index to the tilt outside the graph",
         },
     }

@@ -36,7 +36,11 @@ The family (``encoder``, ``decoder``, ``reward``; ``task=paper`` is the above, t
   surface on which the ball slides into the target, e decaying as exp(-t / lambda).
 * ``decoder="graded"`` (with ``sliding``): 2 actions, tilt magnitude ``tilt_bins_rad[b]``
   by the |sigma| bin; ``decoder="levels"``: N actions, action a tilts ``tilt_levels_rad[a]``
-  in every state; ``decoder="sign"``: the paper's 2 actions and magnitudes by region.
+  in every state; ``decoder="sign"``: the paper's 2 actions and magnitudes by region;
+  ``decoder="proportional"`` (with ``sliding``): 2 actions per gain g of ``tilt_gains_rad_m``,
+  toward - or +, of magnitude min(g |sigma|, ``tilt_limit_rad``) with sigma the continuous
+  sliding variable of the state the tilt is sent in (the graded decoder with bins of zero
+  width: the network picks the direction, the decoder the size).
 * ``reward="potential"``: F = gamma * Phi(s') - Phi(s) with Phi = -|e + ``potential_lambda_s``
   * v| / ``potential_scale_m`` (a function of the continuous (e, v), Ng, Harada & Russell
   1999: it keeps the optimal policies), clipped to +-``potential_clip``, Phi(terminal) = 0,
@@ -45,8 +49,18 @@ The family (``encoder``, ``decoder``, ``reward``; ``task=paper`` is the above, t
 * ``predict_delay``: the controller encodes (and rewards) the observer's state predicted
   forward to when its new command takes effect (a Smith predictor over the command delay and
   the servo lag, :func:`snnctl.physics.observer.predict_ahead`).
+* ``potential_lead_steps`` n: the potential of the reward is that of the state predicted n
+  control periods further (the newest command held), so that a decision's own command,
+  which moves the ball only from the period after it takes effect, reaches the reward of a
+  one-step hold.
 * ``hold_steps`` k: a decision holds its action for k control steps; the rewards of the hold
   are summed, discounted per step (semi-MDP credit).
+* ``reflex_edge_m`` > 0: a protective reflex, fixed and not learned (a brainstem pathway
+  beside the basal ganglia): while the stopping point of an axis, p + v|v| / (2
+  ``reflex_decel_m_s2``) from the (predicted) position p and velocity v, lies beyond
+  ``reflex_edge_m`` from the plate centre, the axis is tilted by ``reflex_tilt_rad`` toward
+  the centre instead of by its network's action (:func:`reflex_tilt`); the controller
+  counts every override and credits no decision that was overridden.
 """
 
 from __future__ import annotations
@@ -61,12 +75,15 @@ STATE_SPACES = (9, 10)
 N_ACTIONS = 2
 """Actions of the paper's decoder (and of ``graded``)."""
 ENCODERS = ("regions", "sliding")
-DECODERS = ("sign", "graded", "levels")
+DECODERS = ("sign", "graded", "levels", "proportional")
 REWARDS = ("paper", "potential")
 
 # Region codes (internal).
 FAR_NEG, NEAR_NEG, TARGET, NEAR_POS, FAR_POS = range(5)
 
+
+MAX_LEAD_STEPS = 10
+"""Largest ``potential_lead_steps`` (control periods)."""
 
 MAX_BINS = 64
 """Most entries of ``sliding_edges_m``, ``tilt_bins_rad`` and ``tilt_levels_rad``: the states
@@ -132,6 +149,12 @@ class DecisionParams:
     """"graded": tilt magnitude of each |sigma| bin (one per bin)."""
     tilt_levels_rad: tuple[float, ...] = (-0.03, -0.01, 0.01, 0.03)
     """"levels": the tilt of each action (rad, increasing)."""
+    tilt_gains_rad_m: tuple[float, ...] = (12.0,)
+    """"proportional": the gains g (rad/m, increasing, > 0) of the tilt magnitude
+    min(g |sigma|, ``tilt_limit_rad``); 2 actions per gain (see :func:`decode_action`)."""
+    tilt_limit_rad: float = 0.1
+    """"proportional": the largest tilt magnitude (rad; at most the plate's
+    ``max_tilt_rad``)."""
     reward: str = "paper"
     """"paper": the shaped table above; "potential": F = gamma Phi(s') - Phi(s)."""
     potential_lambda_s: float = 0.3
@@ -144,6 +167,19 @@ class DecisionParams:
     """Encode the observer's state predicted to when the new command takes effect."""
     hold_steps: int = 1
     """Control steps a decision holds its action (>= 1)."""
+    reflex_edge_m: float = 0.0
+    """Protective reflex (0: off): an axis whose stopping point, p + v|v| / (2
+    ``reflex_decel_m_s2``), lies beyond this distance from the plate centre (m) is tilted by
+    ``reflex_tilt_rad`` toward the centre, overriding its network (:func:`reflex_tilt`)."""
+    reflex_decel_m_s2: float = 0.35
+    """The deceleration the reflex assumes when it predicts where the ball stops (m/s^2;
+    about half what its tilt gives, to leave room for the delay and the servo)."""
+    reflex_tilt_rad: float = 0.1
+    """The reflex's restoring tilt magnitude (rad; at most the plate's ``max_tilt_rad``)."""
+    potential_lead_steps: int = 0
+    """Control periods the potential's state is predicted beyond the state's (the newest
+    command held; needs ``predict_delay``): 1 lets the command of a decision reach the
+    predicted velocity, and so the reward, of its own step (0: the state's prediction)."""
 
     def __post_init__(self) -> None:
         if self.state_space not in STATE_SPACES:
@@ -154,7 +190,7 @@ class DecisionParams:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} is not allowed; "
                                  f"allowed: {allowed}")
-        for name in ("sliding_edges_m", "tilt_bins_rad", "tilt_levels_rad"):
+        for name in ("sliding_edges_m", "tilt_bins_rad", "tilt_levels_rad", "tilt_gains_rad_m"):
             v = getattr(self, name)
             try:
                 vals = tuple(float(x) for x in v)
@@ -169,8 +205,16 @@ class DecisionParams:
         if not isinstance(self.hold_steps, int) or isinstance(self.hold_steps, bool) \
                 or self.hold_steps < 1:
             raise ValueError(f"hold_steps={self.hold_steps!r} must be an integer >= 1")
+        lead = self.potential_lead_steps
+        if not isinstance(lead, int) or isinstance(lead, bool) or not 0 <= lead <= MAX_LEAD_STEPS:
+            raise ValueError(f"potential_lead_steps={lead!r} must be an integer in "
+                             f"[0, {MAX_LEAD_STEPS}]")
+        if lead and not self.predict_delay:
+            raise ValueError(f"potential_lead_steps={lead!r} predicts beyond the Smith "
+                             f"predictor's state: it needs predict_delay=true")
         skip = {"state_space", "encoder", "decoder", "reward", "sliding_edges_m",
-                "tilt_bins_rad", "tilt_levels_rad", "predict_delay", "hold_steps"}
+                "tilt_bins_rad", "tilt_levels_rad", "tilt_gains_rad_m", "predict_delay",
+                "hold_steps", "potential_lead_steps"}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if f.name not in skip and (not isinstance(v, (int, float)) or v < 0
@@ -189,12 +233,23 @@ class DecisionParams:
         if self.decoder == "graded" and len(self.tilt_bins_rad) != len(edges) + 1:
             raise ValueError(f"tilt_bins_rad={self.tilt_bins_rad!r} needs one tilt per |sigma| "
                              f"bin: {len(edges) + 1} for sliding_edges_m={self.sliding_edges_m!r}")
+        if self.decoder == "proportional" and self.encoder != "sliding":
+            raise ValueError(f"decoder='proportional' needs encoder='sliding' (its sigma); got "
+                             f"encoder={self.encoder!r}")
+        gains = np.asarray(self.tilt_gains_rad_m)
+        if gains[0] <= 0 or np.any(np.diff(gains) <= 0):
+            raise ValueError(f"tilt_gains_rad_m={self.tilt_gains_rad_m!r} must be > 0 and "
+                             f"strictly increasing (one pair of actions per gain)")
         if min(self.tilt_bins_rad) < 0:
             raise ValueError(f"tilt_bins_rad={self.tilt_bins_rad!r} are magnitudes (>= 0)")
         levels = np.asarray(self.tilt_levels_rad)
         if len(levels) < 2 or np.any(np.diff(levels) <= 0):
             raise ValueError(f"tilt_levels_rad={self.tilt_levels_rad!r} needs >= 2 strictly "
                              f"increasing tilts (one per action)")
+        if self.reflex_edge_m > 0 and (self.reflex_decel_m_s2 <= 0 or self.reflex_tilt_rad <= 0):
+            raise ValueError(f"the reflex (reflex_edge_m={self.reflex_edge_m!r}) needs "
+                             f"reflex_decel_m_s2 > 0 and reflex_tilt_rad > 0; got "
+                             f"{self.reflex_decel_m_s2!r}, {self.reflex_tilt_rad!r}")
         if self.brake_step_s <= 0:
             raise ValueError(f"brake_step_s={self.brake_step_s!r} must be > 0")
         if not 0 < self.d_target_m < self.d_near_m:
@@ -211,13 +266,30 @@ class DecisionParams:
     @property
     def n_actions(self) -> int:
         """Actions per axis."""
-        return len(self.tilt_levels_rad) if self.decoder == "levels" else N_ACTIONS
+        if self.decoder == "levels":
+            return len(self.tilt_levels_rad)
+        if self.decoder == "proportional":
+            return N_ACTIONS * len(self.tilt_gains_rad_m)
+        return N_ACTIONS
+
+    @property
+    def needs_sigma(self) -> bool:
+        """The decoder reads the continuous sliding variable, not only the state."""
+        return self.decoder == "proportional"
+
+    @property
+    def has_reflex(self) -> bool:
+        """The protective reflex is on (``reflex_edge_m`` > 0)."""
+        return self.reflex_edge_m > 0
 
     def check_tilts(self, max_tilt_rad: float) -> None:
-        """Raise ``ValueError`` naming a decoder tilt beyond the plate's ``max_tilt_rad``."""
+        """Raise ``ValueError`` naming a decoder (or reflex) tilt beyond the plate's
+        ``max_tilt_rad``."""
         fields = {"sign": ("tilt_target_rad", "tilt_near_rad", "tilt_far_rad"),
-                  "graded": ("tilt_bins_rad",), "levels": ("tilt_levels_rad",)}
-        for name in fields[self.decoder]:
+                  "graded": ("tilt_bins_rad",), "levels": ("tilt_levels_rad",),
+                  "proportional": ("tilt_limit_rad",)}
+        names = fields[self.decoder] + (("reflex_tilt_rad",) if self.has_reflex else ())
+        for name in names:
             v = np.abs(np.asarray(getattr(self, name), dtype=np.float64))
             if np.any(v > max_tilt_rad):
                 raise ValueError(f"{name}={getattr(self, name)!r} exceeds the plate's "
@@ -241,7 +313,8 @@ class _Tables(NamedTuple):
     region: np.ndarray
     """(n_states,) region of each state (encoder "regions"; -1 for "sliding")."""
     tilt: np.ndarray
-    """(n_states, n_actions) the decoder's tilt of each action in each state (rad)."""
+    """(n_states, n_actions) the decoder's tilt of each action in each state (rad); for
+    "proportional" the signed gain of each action (rad/m: toward + is > 0)."""
     edges: np.ndarray
     """(len(sliding_edges_m),) the |sigma| bin edges."""
     reward_closer: np.ndarray
@@ -290,6 +363,8 @@ def _tables(params: DecisionParams) -> _Tables:
         region_of = np.full(n, -1, dtype=np.int64)
     if params.decoder == "levels":
         tilt = np.broadcast_to(np.asarray(params.tilt_levels_rad), (n, params.n_actions))
+    elif params.decoder == "proportional":
+        tilt = np.broadcast_to(action_gains_rad_m(params), (n, params.n_actions))
     else:
         if params.decoder == "graded":
             nb = len(params.sliding_edges_m) + 1
@@ -355,8 +430,7 @@ def discretise(error_m: np.ndarray, vel_m_s: np.ndarray, params: DecisionParams)
     bin), b for a negative sigma, nb + b otherwise."""
     t = _tables(params)
     if params.encoder == "sliding":
-        sigma = (np.asarray(error_m, dtype=np.float64)
-                 + params.sliding_lambda_s * np.asarray(vel_m_s, dtype=np.float64))
+        sigma = sliding_variable(error_m, vel_m_s, params)
         b = _count_below(t.edges, np.abs(sigma))
         return np.where(sigma < 0, b, b + (len(t.edges) + 1))
     vbin = _count_below(t.v_thr, vel_m_s)
@@ -402,11 +476,57 @@ def axis_reward(prev_error_m: np.ndarray, error_m: np.ndarray, failed: np.ndarra
     return out
 
 
-def decode_action(action: np.ndarray, state: np.ndarray, params: DecisionParams) -> np.ndarray:
-    """Tilt command (rad) of each discrete action in its state (the decoder's table: ``sign``
-    and ``graded`` tilt toward - for action 0 and toward + for action 1, by region / by
-    |sigma| bin; ``levels`` tilts ``tilt_levels_rad[action]``)."""
-    return _tables(params).tilt[state, action]
+def decode_action(action: np.ndarray, state: np.ndarray, params: DecisionParams,
+                  sigma_m: np.ndarray | None = None) -> np.ndarray:
+    """Tilt command (rad) of each discrete action in its state, the shape of ``action``.
+
+    ``sign`` and ``graded`` tilt toward - for action 0 and toward + for action 1, by region /
+    by |sigma| bin (the decoder's table); ``levels`` tilts ``tilt_levels_rad[action]``;
+    ``proportional`` (G gains g_0 < ... < g_{G-1}) tilts toward - with the gain
+    g_{G-1-a} for action a < G and toward + with g_{a-G} for a >= G, by
+    min(g * |sigma_m|, ``tilt_limit_rad``): ``sigma_m`` (m, the shape of ``action``) is the
+    continuous sliding variable of the state the tilt is sent in, and is needed only there
+    (``ValueError`` without it)."""
+    t = _tables(params)
+    if not params.needs_sigma:
+        return t.tilt[state, action]
+    if sigma_m is None:
+        raise ValueError("decoder='proportional' needs sigma_m, the continuous sliding "
+                         "variable of each state")
+    gain = t.tilt[state, action]
+    mag = np.minimum(np.abs(gain) * np.abs(np.asarray(sigma_m, dtype=np.float64)),
+                     params.tilt_limit_rad)
+    return np.where(gain < 0, -mag, mag)
+
+
+def action_gains_rad_m(params: DecisionParams) -> np.ndarray:
+    """(n_actions,) the signed gain of each action of ``decoder="proportional"`` (rad/m; > 0
+    tilts toward +): -g_{G-1} .. -g_0, g_0 .. g_{G-1}."""
+    if params.decoder != "proportional":
+        raise ValueError(f"decoder={params.decoder!r} has no gains (only 'proportional')")
+    gains = np.asarray(params.tilt_gains_rad_m, dtype=np.float64)
+    return np.concatenate([-gains[::-1], gains])
+
+
+def sliding_variable(error_m: np.ndarray, vel_m_s: np.ndarray, params: DecisionParams
+                     ) -> np.ndarray:
+    """sigma = e + ``sliding_lambda_s`` * v (m) of each (error, velocity) pair."""
+    return (np.asarray(error_m, dtype=np.float64)
+            + params.sliding_lambda_s * np.asarray(vel_m_s, dtype=np.float64))
+
+
+def reflex_tilt(pos_m: np.ndarray, vel_m_s: np.ndarray, params: DecisionParams) -> np.ndarray:
+    """The protective reflex's tilt of each axis (rad; NaN where it does not act), the shape of
+    ``pos_m``: ``-sign(s) * reflex_tilt_rad`` where the stopping point
+    s = p + v|v| / (2 ``reflex_decel_m_s2``) of the position ``pos_m`` (m, from the plate
+    centre) and velocity ``vel_m_s`` lies beyond ``reflex_edge_m``; all NaN when it is off."""
+    p = np.asarray(pos_m, dtype=np.float64)
+    if not params.has_reflex:
+        return np.full(p.shape, np.nan)
+    v = np.asarray(vel_m_s, dtype=np.float64)
+    stop = p + v * np.abs(v) / (2.0 * params.reflex_decel_m_s2)
+    return np.where(np.abs(stop) > params.reflex_edge_m,
+                    -np.sign(stop) * params.reflex_tilt_rad, np.nan)
 
 
 def potential(error_m: np.ndarray, vel_m_s: np.ndarray, params: DecisionParams) -> np.ndarray:

@@ -263,16 +263,21 @@ def command_model_step(state: CommandModel, cmd_rad: np.ndarray, params: PlantPa
 
 
 def predict_ahead(pos_m: np.ndarray, vel_m_s: np.ndarray, commands: CommandModel,
-                  params: PlantParams) -> tuple[np.ndarray, np.ndarray]:
+                  params: PlantParams, lead_steps: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The observed (position, velocity) (B, 2) predicted forward to when a command sent now
     takes effect: ``delay_steps`` control periods of the observer's linear model driven by
-    the queued commands (a Smith predictor). Returns (pos_m, vel_m_s)."""
+    the queued commands (a Smith predictor); then ``lead_steps`` periods more with the newest
+    command held (the newest queued command; without a delay, the servo held where the model
+    has it). Returns (pos_m, vel_m_s)."""
     m = kalman_model(params)
     p = np.asarray(pos_m, dtype=FLOAT)
     v = np.asarray(vel_m_s, dtype=FLOAT)
     a = commands.tilt_rad
     for i in range(params.delay_steps):
         p, v, a = _model_predict(np.stack([p, v, a], axis=-1), commands.queue_rad[:, i, :], m)
+    for _ in range(lead_steps):
+        held = commands.queue_rad[:, -1, :] if params.delay_steps > 0 else a
+        p, v, a = _model_predict(np.stack([p, v, a], axis=-1), held, m)
     return p, v
 
 

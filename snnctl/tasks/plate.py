@@ -36,14 +36,21 @@ class PlateTask:
     Encoding: each axis' error e = position - target and observed velocity v (predicted over
     the command delay when ``decision.predict_delay``) become a state by
     :func:`~snnctl.physics.decision.discretise`. Decoding: the tilt of the action in its state
-    (:func:`~snnctl.physics.decision.decode_action`) as a fraction of ``max_tilt_rad``. Reward:
-    the env's per-axis reward (``reward="paper"``) or the potential-based one.
+    (:func:`~snnctl.physics.decision.decode_action`) as a fraction of ``max_tilt_rad``; a
+    decoder that reads the continuous sliding variable (``proportional``) takes that of the
+    last encoded observation, so :meth:`act` follows the :meth:`encode` of the observation it
+    acts on (as the controller calls them). Reward: the env's per-axis reward
+    (``reward="paper"``) or the potential-based one, of the state predicted
+    ``potential_lead_steps`` periods beyond the encoded one.
     """
 
     name = "plate"
 
     def __init__(self, plant: PlantParams, decision: dp.DecisionParams):
         decision.check_tilts(plant.max_tilt_rad)
+        if decision.has_reflex and decision.reflex_edge_m >= plant.half_width_m:
+            raise ValueError(f"reflex_edge_m={decision.reflex_edge_m!r} must lie inside the "
+                             f"plate (half_width_m={plant.half_width_m!r})")
         self.plant, self.decision = plant, decision
         self.n_networks = plant.axes
         """One network per controlled axis (x, y; x only on a ball-and-beam)."""
@@ -52,6 +59,14 @@ class PlateTask:
         self.shaped = decision.reward == "potential"
         self.target = np.asarray(plant.target_m, dtype=np.float64)
         self.commands: CommandModel = command_model_init(plant, 1)
+        self.sigma = np.zeros((1, self.n_networks))
+        """(B, N) the sliding variable of the last encoded observation (m)."""
+        self.reflex = np.full((1, self.n_networks), np.nan)
+        """(B, N) the reflex's tilt for the last encoded observation (rad; NaN: none)."""
+        self.overrides: np.ndarray | None = (np.zeros((1, self.n_networks), dtype=bool)
+                                             if decision.has_reflex else None)
+        """(B, N) bool: the last :meth:`act` sent the reflex's tilt instead of the network's
+        (None: no reflex)."""
 
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
         if rows is None or self.commands.tilt_rad.shape[0] != batch:
@@ -76,12 +91,37 @@ class PlateTask:
 
     def encode(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         e, v = self.error_velocity(obs)
-        e, v = e[:, :self.n_networks], v[:, :self.n_networks]
-        states = dp.discretise(e, v, self.decision)
-        return states, (dp.potential(e, v, self.decision) if self.shaped else None)
+        n = self.n_networks
+        states = dp.discretise(e[:, :n], v[:, :n], self.decision)
+        if self.decision.needs_sigma:
+            self.sigma = dp.sliding_variable(e[:, :n], v[:, :n], self.decision)
+        if self.decision.has_reflex:
+            self.reflex = dp.reflex_tilt(e[:, :n] + self.target[:n], v[:, :n], self.decision)
+        if not self.shaped:
+            return states, None
+        lead = self.decision.potential_lead_steps
+        if lead:
+            o = as_batch(obs)
+            p, v = predict_ahead(o[:, :2], o[:, 2:], self.commands, self.plant, lead_steps=lead)
+            e = p - self.target
+        return states, dp.potential(e[:, :n], v[:, :n], self.decision)
 
     def act(self, actions: np.ndarray, states: np.ndarray, active: np.ndarray) -> np.ndarray:
-        tilt = dp.decode_action(actions, states, self.decision)
+        sigma = None
+        if self.decision.needs_sigma:
+            if self.sigma.shape != np.shape(actions):
+                raise ValueError(f"the proportional decoder has the sliding variable of "
+                                 f"{self.sigma.shape[0]} plates, the actions are for "
+                                 f"{np.shape(actions)[0]}: encode the observation first")
+            sigma = self.sigma
+        tilt = dp.decode_action(actions, states, self.decision, sigma)
+        if self.decision.has_reflex:
+            if self.reflex.shape != tilt.shape:
+                raise ValueError(f"the reflex has the state of {self.reflex.shape[0]} plates, "
+                                 f"the actions are for {tilt.shape[0]}: encode first")
+            over = np.isfinite(self.reflex) & np.asarray(active, dtype=bool)[:, None]
+            tilt = np.where(over, self.reflex, tilt)
+            self.overrides = over
         if self.n_networks < AXES:                     # a ball-and-beam: y is not driven
             tilt = np.concatenate([tilt, np.zeros((tilt.shape[0], AXES - tilt.shape[1]))], 1)
         cmd = np.minimum(np.maximum(tilt / self.plant.max_tilt_rad, -1.0), 1.0)
