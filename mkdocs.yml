@@ -73,4 +73,5 @@ nav:
       - Overview: results/index.md
       - Learning curves: results/learning-curves.md
       - Paper comparison: results/paper-comparison.md
+      - Decision design: results/design.md
       - Speed: results/speed.md

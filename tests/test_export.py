@@ -35,7 +35,6 @@ from snnctl.cli import export as export_cli
 from snnctl.cli.schemas import preset
 from snnctl.experiments import export
 from snnctl.metrics import MetricsParams
-from snnctl.physics import decision as dp
 from snnctl.physics.decision import DecisionParams
 from snnctl.runs import session as runner
 from snnctl.snn.bdm import BDMSNN, PROJECTIONS
@@ -246,10 +245,11 @@ def test_metadata_records_task_run_version_and_what_nir_cannot_express(trained, 
     assert len(task["states"]) == d.n_states == 10
     assert task["states"]["0"] == "sigma < 0, |sigma| in [0, 2] mm"
     assert task["states"]["9"] == "sigma >= 0, |sigma| in (20, inf) mm"
-    assert task["actions"] == {"0": "tilt toward -", "1": "tilt toward +"}
-    s, a = np.meshgrid(np.arange(d.n_states), np.arange(2), indexing="ij")
-    np.testing.assert_array_equal(task["tilt_rad"], dp.decode_action(a, s, d))
-    assert task["decision"]["encoder"] == "sliding" and task["decision"]["hold_steps"] == 3
+    k, limit = d.tilt_gains_rad_m[0], d.tilt_limit_rad
+    assert task["actions"] == {"0": f"tilt toward - by min({k:g} rad/m |sigma|, {limit:g} rad)",
+                               "1": f"tilt toward + by min({k:g} rad/m |sigma|, {limit:g} rad)"}
+    np.testing.assert_array_equal(task["tilt_gain_rad_m"], np.tile([-k, k], (d.n_states, 1)))
+    assert task["decision"]["encoder"] == "sliding" and task["decision"]["hold_steps"] == 1
     np.testing.assert_array_equal(task["decision"]["sliding_edges_m"], d.sliding_edges_m)
     layout = meta["layout"]
     assert layout["axes"] == "x,y" and layout["neurons_per_axis"] == ctrl.network.n_neurons
@@ -260,7 +260,8 @@ def test_metadata_records_task_run_version_and_what_nir_cannot_express(trained, 
     missing = meta["not_expressed"]
     for key in ("membrane_floor", "synaptic_delay", "integration", "exploration_noise",
                 "first_spike_readout", "tie_break", "silent_fallback", "plasticity",
-                "decision_start", "state_encoder", "action_decoder", "current_precision"):
+                "decision_start", "state_encoder", "action_decoder", "current_precision",
+                "protective_reflex"):
         assert missing[key]["treat"] and missing[key]["snnctl"], key
     assert float(missing["membrane_floor"]["value"]) == ctrl.config.v_floor
     assert meta["config"]["w_max"] == ctrl.config.w_max and "backend" not in meta["config"]

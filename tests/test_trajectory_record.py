@@ -68,5 +68,7 @@ def test_the_recorded_state_and_reward_are_the_networks_and_the_rules():
         np.testing.assert_allclose(r[mask], expect[mask], rtol=1e-12, atol=0)
         checked += int(mask.sum())
     assert checked > STEPS // 4
-    assert np.isfinite(reward).all()
-    assert np.any(reward != np.stack([t["env_reward_x"], t["env_reward_y"]], 1))
+    # A step the protective reflex overrode is not credited (NaN); every other one is.
+    reflex = np.stack([t["reflex_x"], t["reflex_y"]], axis=1).astype(bool)
+    assert np.isfinite(reward[~reflex]).all() and np.isnan(reward[reflex]).all()
+    assert np.any(reward[~reflex] != np.stack([t["env_reward_x"], t["env_reward_y"]], 1)[~reflex])

@@ -50,6 +50,9 @@ class Task(Protocol):
     shaped: bool
     """The reward is potential-based: :meth:`shaped_reward` completes it from the next
     observation's potential (:meth:`reward` returns only the terminal rows' part)."""
+    overrides: np.ndarray | None
+    """(B, n_networks) bool: the last :meth:`act` sent a protective reflex's action instead
+    of the network's there (its decision is not credited); None: the task has no reflex."""
 
     def reset(self, batch: int, rows: np.ndarray | None = None) -> None:
         """New episodes for ``rows`` (B,) bool of ``batch`` envs (None: all, resized)."""

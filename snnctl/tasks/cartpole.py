@@ -118,6 +118,8 @@ class CartPoleTask:
     n_networks = 1
     n_actions = 2
     shaped = False
+    overrides: np.ndarray | None = None
+    """No protective reflex."""
 
     def __init__(self, params: CartPoleParams):
         self.params = params
