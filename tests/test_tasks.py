@@ -305,3 +305,30 @@ def test_both_rules_run_the_robust_task_without_nan():
         for t in list(c.network.state_dict().values()) + list(c.rule.state_dict().values()):
             if t.is_floating_point():
                 assert torch.isfinite(t).all()
+
+
+@pytest.mark.parametrize("task", ["robust", "robust_v1"])
+def test_a_ball_at_rest_against_the_rim_is_brought_back(task):
+    """A disturbance that leaves the ball at rest near the rim (85 mm out on both axes, on a
+    turbulent plate): fresh networks of ``task=robust`` bring it back to the centre and keep
+    it on the plate on 8 of 8 seeds (the reflex starts it rolling, the networks take over),
+    where ``task=robust_v1``, without the reflex, drops it."""
+    d = preset("task", task)
+    plant = preset("plant", "turbulent")
+    env = BallOnPlateVectorEnv(num_envs=8, decision=d, params=plant.replace(
+        init_pos_m=(0.085, -0.085), init_vel_m_s=(0.0, 0.0)), max_episode_steps=None)
+    c = BDMSNNController(env.params, env.decision, BDMSNNConfig(), seed=3)
+    c.reset(8)
+    obs, _ = env.reset(seed=11)
+    falls = np.zeros(8)
+    near = np.zeros(8, dtype=bool)
+    for k in range(250):                                          # 5 s
+        obs, _, term, _, info = env.step(c.predict(obs))
+        c.observe(obs, info["axis_reward"], info, term)
+        falls += term
+        if k >= 200:
+            near |= np.hypot(*info["pos_m"].T) < 0.02
+    if task == "robust":
+        assert falls.sum() == 0 and near.all()
+    else:
+        assert falls.sum() > 0
