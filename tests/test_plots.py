@@ -198,3 +198,24 @@ def test_kept_rasters_are_drawn_labelled_into_plots_and_tensorboard(tmp_path):
     assert len(images) == TB_RASTERS_MAX
     assert images[0].step == steps[0] and images[-1].step == steps[-1]
     assert draw_rasters(tmp_path / "nothing") == []
+
+
+def test_log_axis_ticks_keep_their_powers_and_a_label_stays_literal():
+    """A figure's own tick labels (a log axis' 10^4) are typeset by matplotlib; a text that
+    came from a run folder or an override (``$\\frac{$``) is drawn as written, never parsed
+    as TeX (it would raise)."""
+    from matplotlib.figure import Figure
+
+    from snnctl.common.figures import png_bytes
+
+    fig = Figure()
+    ax = fig.add_subplot()
+    ax.semilogx([1e3, 1e4, 1e5], [1.0, 2.0, 3.0], label="$\\frac{$")
+    ax.set_title("a$b")
+    ax.legend()
+    assert png_bytes(fig).startswith(b"\x89PNG")
+    ticks = [t for t in ax.xaxis.get_ticklabels() if t.get_text()]
+    assert ticks and all(t.get_text().startswith("$\\mathdefault{10^{") for t in ticks)
+    assert all(t.get_parse_math() for t in ticks)   # typeset, not shown as "$\mathdefault"
+    assert not ax.title.get_parse_math()
+    assert not ax.get_legend().get_texts()[0].get_parse_math()

@@ -31,11 +31,26 @@ def layout(fig: Figure) -> None:
     fig.subplots_adjust(**MARGINS)
 
 
+def _formatter_texts(fig: Figure) -> set[int]:
+    """The ids of the texts matplotlib's tick formatters write (tick labels, offset texts):
+    the only ones whose mathtext (``10^{4}`` on a log axis) is its own, not the user's."""
+    out: set[int] = set()
+    for ax in fig.axes:
+        for axis in (ax.xaxis, ax.yaxis):
+            out.add(id(axis.get_offset_text()))
+            for tick in axis.get_major_ticks() + axis.get_minor_ticks():
+                out.update((id(tick.label1), id(tick.label2)))
+    return out
+
+
 def png_bytes(fig: Figure) -> bytes:
-    """``fig`` rendered as a PNG. Every text is drawn as it is written: labels come from run
-    folders and overrides (``$`` in one is a dollar sign, never TeX for matplotlib to parse)."""
+    """``fig`` rendered as a PNG. Every text but the tick formatters' is drawn as it is
+    written: labels come from run folders and overrides (``$`` in one is a dollar sign, never
+    TeX for matplotlib to parse)."""
+    ticks = _formatter_texts(fig)          # (ticks made while drawing copy these)
     for text in fig.findobj(Text):
-        text.set_parse_math(False)
+        if id(text) not in ticks:
+            text.set_parse_math(False)
     FigureCanvasAgg(fig)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)
