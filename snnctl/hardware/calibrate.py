@@ -42,7 +42,7 @@ import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -362,13 +362,27 @@ class TiltFit:
     """Per roll: axis, wire tilt (rad), acceleration (m/s^2, both axes), samples fitted."""
 
 
-def _roll(plate: RawPlate, hand: Hand, touch: RigCalibration, axis: int, wire_rad: float,
-          start_m: float, steps: int, what: str, min_frac: float,
-          edge_m: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
-    """One roll: the ball held at ``start_m`` on ``axis`` (0 on the other), let go under the
-    raw wire tilt for ``steps`` control periods, or until a reading puts it ``edge_m`` from
-    the centre on either axis; returns (plate clock s, calibrated positions (n, 2) m) of its
-    readings."""
+class Roll(NamedTuple):
+    """One roll of the ball: where it starts, under which raw wire tilt, for how long."""
+
+    axis: int
+    wire_rad: float
+    start_m: float
+    """Start on ``axis`` (0 on the other), m."""
+    steps: int
+    """Longest roll, control periods."""
+    what: str
+    """Where the hand puts the ball (told to a person)."""
+    edge_m: float = math.inf
+    """The roll ends once a reading puts the ball this far from the centre on either axis."""
+
+
+def _roll(plate: RawPlate, hand: Hand, touch: RigCalibration, roll: Roll, min_frac: float
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """One roll: the ball held at ``roll.start_m`` on ``roll.axis``, let go under the raw wire
+    tilt for ``roll.steps`` control periods or until it reaches ``roll.edge_m``; returns
+    (plate clock s, calibrated positions (n, 2) m) of its readings."""
+    axis, wire_rad, start_m, steps, what, edge_m = roll
     start = [0.0, 0.0]
     start[axis] = start_m
     hand.place(start[0], start[1], what)
@@ -402,8 +416,9 @@ def check_direction(plate: RawPlate, hand: Hand, touch: RigCalibration,
     for axis in range(2):
         moved = []
         for sign in (1.0, -1.0):
-            _, pos = _roll(plate, hand, touch, axis, sign * cfg.check_tilt_rad, 0.0,
-                           cfg.check_steps, "the centre", cfg.min_readings_frac)
+            _, pos = _roll(plate, hand, touch, Roll(axis, sign * cfg.check_tilt_rad, 0.0,
+                                                   cfg.check_steps, "the centre"),
+                           cfg.min_readings_frac)
             moved.append(pos[-1] - pos[0])
         along = moved[0][axis] - moved[1][axis]
         across = moved[0][1 - axis] - moved[1][1 - axis]
@@ -436,9 +451,10 @@ def measure_tilt(plate: RawPlate, hand: Hand, touch: RigCalibration, plant: Plan
         accel = []
         for tilt in cfg.tilt_tilts_rad:
             start = -direction[axis] * float(np.sign(tilt)) * cfg.tilt_start_m
-            t, pos = _roll(plate, hand, touch, axis, tilt, start, cfg.tilt_steps,
-                           f"the start mark of the {AXES[axis]} roll", cfg.min_readings_frac,
-                           cfg.edge_m)
+            t, pos = _roll(plate, hand, touch,
+                           Roll(axis, tilt, start, cfg.tilt_steps,
+                                f"the start mark of the {AXES[axis]} roll", cfg.edge_m),
+                           cfg.min_readings_frac)
             try:
                 a, n = roll_acceleration(t, pos, cfg.fit_skip_s, cfg.moved_m,
                                          plant.viscous_friction, cfg.edge_m)
